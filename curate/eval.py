@@ -3,6 +3,8 @@
 Episodes are spread over worker processes (each builds its own env and policy once). Episode k
 evaluates object ``ids[k % len(ids)]`` of the split (ids sorted) with seed
 ``derive_seed(seed, "episode", k)``, so the table does not depend on the number of workers.
+``--episodes-per-object K`` runs ``K * len(ids)`` episodes, so each object gets K of them, each
+with its own seed.
 Every episode is logged to ``<log-dir>/<k>-<object>.mcap`` unless ``--no-log``.
 
 Sweeps (``--sweep yaw|friction|force|grid``) repeat the evaluation for each value of one
@@ -39,8 +41,8 @@ SWEEPS: dict[str, tuple[str, tuple[float, ...], str]] = {
 }
 
 # Flags of `curate eval` itself: EnvConfig fields with these names are not turned into flags.
-_OWN_FLAGS = {"manifest", "split", "policy", "episodes", "workers", "seed", "log_dir", "out",
-              "sweep", "sweep_values", "log", "progress"}
+_OWN_FLAGS = {"manifest", "split", "policy", "episodes", "episodes_per_object", "workers", "seed",
+              "log_dir", "out", "sweep", "sweep_values", "log", "progress"}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -235,6 +237,7 @@ def evaluate(
     log_dir: str | Path | None = None,
     progress: bool = True,
     log_hz: float = 20.0,
+    episodes_per_object: int | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Evaluate ``policy`` on ``split`` of ``manifest``.
 
@@ -244,6 +247,8 @@ def evaluate(
         policy: a baseline name or checkpoint path (``curate.baselines.get_policy``).
         config: an ``EnvConfig``; None uses the defaults with the policy's gripper.
         episodes: number of episodes (None: one per object of the split).
+        episodes_per_object: K episodes per object (``K * len(ids)`` in all, each object K
+            times, each episode its own seed); exclusive with ``episodes``.
         workers: worker processes (1 runs in this process).
         seed: run seed; episode seeds derive from it.
         log_dir: folder for the MCAP logs, or None for no logs.
@@ -274,7 +279,18 @@ def evaluate(
     if not ids:
         env.close()
         raise CurateError(f"{manifest}: split {split!r} has no objects")
-    n = len(ids) if episodes is None else int(episodes)
+    if episodes is not None and episodes_per_object is not None:
+        env.close()
+        raise CurateError("give --episodes or --episodes-per-object, not both")
+    if episodes_per_object is not None:
+        if int(episodes_per_object) < 1:
+            env.close()
+            raise CurateError("--episodes-per-object must be at least 1")
+        # Episode k still evaluates ids[k % len(ids)], so K rounds over the ids give each
+        # object K episodes and keep the episode -> (object, seed) mapping of --episodes.
+        n = int(episodes_per_object) * len(ids)
+    else:
+        n = len(ids) if episodes is None else int(episodes)
     if n < 1:
         env.close()
         raise CurateError("--episodes must be at least 1")
@@ -345,6 +361,7 @@ def sweep(
     seed: int = 0,
     log: bool = True,
     progress: bool = True,
+    episodes_per_object: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate once per value of one EnvConfig field; write each table and a summary.
 
@@ -363,7 +380,8 @@ def sweep(
         cfg = dataclasses.replace(base_config, **{field: v})
         sub = out_dir / safe_name(f"{field}={v}")
         table, _ = evaluate(manifest, split, policy, config=cfg, episodes=episodes, workers=workers,
-                            seed=seed, log_dir=sub if log else None, progress=progress)
+                            seed=seed, log_dir=sub if log else None, progress=progress,
+                            episodes_per_object=episodes_per_object)
         table = {**table, "sweep": {"field": field, "value": v}}
         write_table(table, sub / "table.json")
         tables.append(table)
@@ -412,6 +430,9 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", help=f"{SPLIT_HELP} (default: test)")
     p.add_argument("--policy", required=True, help="wsg50, passive, random, or a checkpoint path")
     p.add_argument("--episodes", type=int, default=None, help="episodes to run (default: one per object)")
+    p.add_argument("--episodes-per-object", type=int, default=None, metavar="K",
+                   help="run K episodes per object, each with its own seed, and report per-object "
+                   "success rates (the yaw differs between them only with --yaw-range-deg)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default: 1)")
     p.add_argument("--seed", type=int, default=0, help="run seed (default: 0)")
     p.add_argument("--log-dir", default=None, help="MCAP log folder (default: logs/<manifest>-<policy>-<split>-s<seed>)")
@@ -450,7 +471,8 @@ def run_eval(args: argparse.Namespace) -> int:
         out_dir = Path(args.out).with_suffix("") if args.out else log_dir
         summary = sweep(args.sweep, args.sweep_values, config, args.manifest, args.split, args.policy,
                         out_dir=out_dir, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                        log=args.log, progress=args.progress)
+                        log=args.log, progress=args.progress,
+                        episodes_per_object=args.episodes_per_object)
         for t in summary["tables"]:
             print(f"{summary['field']} = {t['sweep']['value']}")
             print(to_text(t))
@@ -459,7 +481,8 @@ def run_eval(args: argparse.Namespace) -> int:
         return 0
     table, _ = evaluate(args.manifest, args.split, args.policy, config=config, episodes=args.episodes,
                         workers=args.workers, seed=args.seed, log_dir=log_dir if args.log else None,
-                        progress=args.progress, log_hz=args.log_hz)
+                        progress=args.progress, log_hz=args.log_hz,
+                        episodes_per_object=args.episodes_per_object)
     out = Path(args.out) if args.out else log_dir / "table.json"
     paths = write_table(table, out)
     print(to_text(table))

@@ -30,13 +30,20 @@ def cli_run(tmp_path_factory, manifest):
 def test_eval_table_file_shape(cli_run, capsys):
     root, out = cli_run
     table = orjson.loads(out.read_bytes())
-    assert set(table) == {"overall", "per_dataset", "policy", "manifest", "split", "seed"}
+    assert set(table) == {"overall", "per_dataset", "per_object", "episodes", "policy", "manifest",
+                          "split", "seed"}
     assert table["policy"] == "passive" and table["split"] == "all" and table["seed"] == 2
     assert table["manifest"] == "simkit"
-    assert set(table["overall"]) == {"n", "S", "Q1", "T", "GwL", "GtL"}
+    assert set(table["overall"]) == {"n", "S", "S_ci", "Q1", "T", "GwL", "GtL"}
     assert table["overall"]["n"] == 2 and list(table["per_dataset"]) == ["simkit"]
     # The passive baseline holds a box and a cylinder (the env's physics sanity cases).
     assert table["overall"]["S"] == 100.0
+    # Wilson at 2/2: the upper bound is exactly 100, the lower well below it.
+    assert table["overall"]["S_ci"][1] == 100.0 and 30.0 < table["overall"]["S_ci"][0] < 40.0
+    assert [e["object_id"] for e in table["episodes"]] == ["simkit/box", "simkit/cylinder"]
+    assert [e["episode"] for e in table["episodes"]] == [0, 1]
+    assert list(table["per_object"]) == ["simkit/box", "simkit/cylinder"]
+    assert all(row["n"] == 1 and row["successes"] == 1 for row in table["per_object"].values())
     assert table["overall"]["Q1"] > 0 and table["overall"]["T"] > 0
     assert table["overall"]["GwL"] + table["overall"]["GtL"] == 100.0
     assert out.with_suffix(".md").read_text().startswith("**passive**")

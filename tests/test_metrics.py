@@ -53,14 +53,17 @@ def test_summary_values():
 
 
 def test_empty_and_no_success():
-    assert summarize([]) == {"n": 0, "S": 0.0, "Q1": None, "T": None, "GwL": 0.0, "GtL": 0.0}
+    assert summarize([]) == {"n": 0, "S": 0.0, "S_ci": None, "Q1": None, "T": None, "GwL": 0.0,
+                             "GtL": 0.0}
     s = summarize([RESULTS[1]])
     assert s["S"] == 0.0 and s["Q1"] is None and s["T"] is None and s["GtL"] == 100.0
+    assert s["S_ci"] == [0.0, pytest.approx(79.35, abs=0.01)]  # Wilson at 0/1
 
 
 def test_table_shape_per_dataset_and_order_independence():
     t = make_table(RESULTS, policy="passive", manifest="m", split="test", seed=3)
-    assert set(t) == {"overall", "per_dataset", "policy", "manifest", "split", "seed"}
+    assert set(t) == {"overall", "per_dataset", "per_object", "episodes", "policy", "manifest",
+                      "split", "seed"}
     assert list(t["per_dataset"]) == ["abc", "ycb"]
     assert t["per_dataset"]["ycb"]["S"] == pytest.approx(50.0)
     assert t["per_dataset"]["abc"]["n"] == 3
@@ -73,7 +76,7 @@ def test_table_shape_per_dataset_and_order_independence():
 def test_text_markdown_and_files(tmp_path):
     t = make_table(RESULTS, policy="passive", manifest="m", split="tag:chal-h", seed=0)
     md = to_markdown(t)
-    assert "| all | 5 | 60.0 | 0.400 | 2.67 | 40.0 | 40.0 |" in md
+    assert "| all | 5 | 60.0 | 23.1–88.2 | 0.400 | 2.67 | 40.0 | 40.0 |" in md
     assert "| abc | 3 |" in md and "| ycb | 2 |" in md
     assert "passive" in to_text(t)
     js, mdp, png = write_table(t, tmp_path / "out" / "table.json")
@@ -83,3 +86,26 @@ def test_text_markdown_and_files(tmp_path):
     # Same table, same bytes (no timestamps in the PNG).
     _, _, png2 = write_table(t, tmp_path / "again" / "table.json")
     assert png2.read_bytes() == png.read_bytes()
+
+
+def test_per_object_rates_and_episode_records():
+    # Object ycb/o0 evaluated three times (two successes), abc/o2 once.
+    rs = [res(0, "ycb", True), res(2, "abc", False)]
+    rs += [{**res(k, "ycb", k != 3), "object_id": "ycb/o0"} for k in (1, 3)]
+    t = make_table(rs, policy="p", manifest="m", split="all", seed=0)
+    assert list(t["per_object"]) == ["abc/o2", "ycb/o0"]
+    row = t["per_object"]["ycb/o0"]
+    assert (row["n"], row["successes"]) == (3, 2)
+    assert row["S"] == pytest.approx(200.0 / 3)
+    lo, hi = row["S_ci"]
+    assert lo < row["S"] < hi
+    assert tuple(row) == ("n", "successes", "S", "S_ci")
+    # The episode records travel in episode order, unchanged, for `curate compare`.
+    assert [e["episode"] for e in t["episodes"]] == [0, 1, 2, 3]
+    assert t["episodes"][2] == rs[1]
+    # With an object repeated, the Markdown and the text gain a per-object section.
+    md = to_markdown(t)
+    assert "| ycb/o0 | 3 | 2 | 66.7 |" in md and "| object |" in md
+    assert "ycb/o0" in to_text(t)
+    single = make_table(RESULTS, policy="p", manifest="m", split="all", seed=0)
+    assert "| object |" not in to_markdown(single)
