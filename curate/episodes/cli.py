@@ -1,4 +1,4 @@
-"""``curate logs info|metrics|replay|analyze|recover LOG...``.
+"""``curate logs info|metrics|replay|analyze|recover|render LOG...``.
 
 LOG arguments are MCAP files or folders (searched recursively for ``*.mcap``).
 """
@@ -34,6 +34,24 @@ def configure_logs(p: argparse.ArgumentParser) -> None:
     q.add_argument("logs", nargs="+", metavar="LOG")
     q.add_argument("--out", default=None, help="write the analysis as JSON")
     q.add_argument("--plots", default=None, help="folder for one PNG per episode (default: none)")
+
+    q = sub.add_parser("render", help="draw the logged episodes into an animated GIF (PyBullet TinyRenderer)")
+    q.add_argument("logs", nargs="+", metavar="LOG", help="episode logs or folders, shown in the order given "
+                   "(a folder's logs in name order, that is episode order)")
+    q.add_argument("--out", required=True, help="the GIF to write")
+    q.add_argument("--fps", type=float, default=20.0, help="GIF frames per second (default: 20, real time for "
+                   "logs written at the default --log-hz 20)")
+    q.add_argument("--size", default="320x240", help="WxH of one episode's picture (default: 320x240)")
+    q.add_argument("--every", type=int, default=1, help="keep every N-th logged frame; the last is always "
+                   "kept (default: 1)")
+    q.add_argument("--manifest", default=None, help="manifest to load objects from (default: the one logged)")
+    q.add_argument("--layout", choices=("sequence", "tiles"), default="sequence",
+                   help="several logs one after another (default) or side by side on one clock")
+    q.add_argument("--columns", type=int, default=None, help="tiles per row (default: all in one row, up to 4)")
+    q.add_argument("--camera", choices=("follow", "fixed"), default="follow",
+                   help="follow: close view riding with the gripper (default); fixed: ground to 35 cm")
+    q.add_argument("--shadows", action="store_true", help="cast shadows (about 1.5-2x the render time)")
+    q.add_argument("--pause", type=float, default=1.0, help="seconds each episode's result stays up (default: 1)")
 
     q = sub.add_parser("recover", help="rewrite a truncated MCAP into a valid indexed file")
     q.add_argument("logs", nargs=1, metavar="LOG")
@@ -119,5 +137,15 @@ def run_logs(args: argparse.Namespace) -> int:
             print(f"wrote {out}")
         if args.plots:
             print(f"plots in {args.plots}")
+        return 0
+    if cmd == "render":
+        from curate.episodes.render import format_report as format_render
+        from curate.episodes.render import ordered_logs, parse_size, render_logs
+
+        # The order given, not the sorted union: a figure's episodes play in the order asked.
+        rep = render_logs(ordered_logs(args.logs), args.out, fps=args.fps, size=parse_size(args.size), every=args.every,
+                          manifest=args.manifest, layout=args.layout, columns=args.columns,
+                          camera=args.camera, shadows=args.shadows, pause_s=args.pause)
+        print(format_render(rep))
         return 0
     raise CurateError(f"unknown logs action {cmd!r}")
