@@ -86,18 +86,26 @@ BASELINES = ("wsg50", "passive", "random")
 
 
 def get_policy(name_or_path: str) -> Policy:
-    """A baseline by name (``wsg50``, ``passive``, ``random``).
-
-    Checkpoint paths are for the trained policy of the RL trainer (a later issue); until it
-    exists a path is refused with the reason.
-    """
+    """A baseline by name (``wsg50``, ``passive``, ``random``), a scripted pin strategy
+    (``scripted:<name>``, curate.rl.scripted), or a trained policy folder (curate.rl.policy)."""
     if name_or_path == "wsg50":
         return SqueezeThenLift("wsg50", "wsg50")
     if name_or_path == "passive":
         return SqueezeThenLift("passive", "pin")
     if name_or_path == "random":
         return RandomPolicy()
+    if name_or_path.startswith("scripted:"):
+        from curate.rl.scripted import STRATEGIES, ScriptedPolicy
+
+        if name_or_path[9:] not in STRATEGIES:
+            raise CurateError(f"unknown scripted strategy {name_or_path[9:]!r}; choose from {', '.join(STRATEGIES)}")
+        return ScriptedPolicy(name_or_path[9:])
     p = Path(name_or_path)
+    if p.is_dir():
+        from curate.rl.policy import load_policy
+
+        return load_policy(p)
     if p.exists():
-        raise CurateError(f"{p}: loading trained checkpoints needs the RL trainer (curate.rl), which this build does not have")
-    raise CurateError(f"unknown policy {name_or_path!r}: use one of {', '.join(BASELINES)} or a checkpoint path")
+        raise CurateError(f"{p}: a trained policy is a folder (config.json + policy.safetensors), not a file")
+    raise CurateError(f"unknown policy {name_or_path!r}: use one of {', '.join(BASELINES)}, "
+                      "scripted:<strategy>, or a policy folder")

@@ -1,7 +1,8 @@
 """The ``curate`` command.
 
 Each subcommand lives in the module that does its work: the module defines
-``configure_<name>(parser)`` to add its arguments and ``run_<name>(args) -> int`` to run it.
+``configure_<name>(parser)`` to add its arguments and ``run_<name>(args) -> int`` to run it
+(dashes in the name become underscores: ``train-encoder`` -> ``configure_train_encoder``).
 Those modules keep heavy imports (torch, pybullet, open3d) inside functions, so ``curate --help``
 stays fast.
 """
@@ -27,7 +28,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "diff": ("curate.sets.diff", "compare two manifests; exit 1 when they differ"),
     "eval": ("curate.eval", "run a policy over a manifest split and print the paper's table"),
     "compare": ("curate.compare", "pair two eval tables episode by episode: wins, McNemar p, S difference"),
+    "train": ("curate.rl.train", "train a pin-pression policy with SAC on a manifest's train split (the paper's curriculum)"),
     "logs": ("curate.episodes.cli", "inspect, score, replay, analyse and recover MCAP episode logs"),
+    "train-encoder": ("curate.rl.encoders", "train the DGCNN object encoder once on a manifest's train split"),
 }
 
 
@@ -49,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         p = sub.add_parser(name, help=help_text, description=help_text)
-        getattr(mod, f"configure_{name}")(p)
-        p.set_defaults(_run=getattr(mod, f"run_{name}"))
+        attr = name.replace("-", "_")
+        getattr(mod, f"configure_{attr}")(p)
+        p.set_defaults(_run=getattr(mod, f"run_{attr}"))
     return parser
 
 

@@ -91,8 +91,15 @@ def run_episode(
     episode: int,
     writer_factory: Callable[[dict[str, Any]], Any] | None = None,
     metadata: dict[str, Any] | None = None,
+    on_step: Callable[[np.ndarray, np.ndarray, float, np.ndarray, bool, dict[str, Any]], None] | None = None,
+    yaw_deg: float | None = None,
 ) -> dict[str, Any]:
     """Run one episode and return its result (``curate.metrics.episode_result``).
+
+    A policy with a ``begin_episode(info)`` method gets the reset's ``info`` (object id,
+    point cloud) before its first action. ``on_step(obs, action, reward, next_obs,
+    terminated, info)`` is called after every step (the RL trainer collects transitions so).
+    ``yaw_deg`` fixes the object's yaw (else the env's seeded draw).
 
     Args:
         env: a ``PinPressionEnv``.
@@ -106,8 +113,10 @@ def run_episode(
     """
     from curate.metrics import episode_result
 
-    obs, info = env.reset(seed=int(seed), options={"object": object_id})
+    obs, info = env.reset(seed=int(seed), options={"object": object_id, "yaw_deg": yaw_deg})
     policy.reset(derive_seed(seed, "policy"))
+    if hasattr(policy, "begin_episode"):
+        policy.begin_episode(info)
     writer = None
     if writer_factory is not None:
         meta = dict(metadata or {})
@@ -138,7 +147,10 @@ def run_episode(
         terminated = truncated = False
         while not (terminated or truncated):
             action = np.asarray(policy.act(obs), dtype=np.float32)
+            prev = obs
             obs, reward, terminated, truncated, info = env.step(action)
+            if on_step is not None:
+                on_step(prev, action, float(reward), obs, bool(terminated), info)
             steps += 1
             total += float(reward)
             if writer is not None:
@@ -268,9 +280,13 @@ def evaluate(
     if not manifest.is_file():
         raise CurateError(f"{manifest}: no such manifest")
     pol = get_policy(policy)
+    # A trained policy names the object encoder it was trained with; the env must use it.
+    overrides = dict(getattr(pol, "env_overrides", {}) or {})
     if config is None:
-        config = EnvConfig(gripper=pol.gripper)
-    elif config.gripper != pol.gripper:
+        config = EnvConfig(gripper=pol.gripper, **overrides)
+    elif overrides and config.encoder == EnvConfig().encoder:
+        config = dataclasses.replace(config, **overrides)
+    if config.gripper != pol.gripper:
         raise CurateError(f"policy {pol.name!r} drives the {pol.gripper!r} gripper, but the env "
                           f"config asks for {config.gripper!r}")
     # The parent builds one env to resolve the split (and, with one worker, to run it).

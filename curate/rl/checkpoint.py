@@ -1,0 +1,243 @@
+"""Checkpoints of a training run, written so that a kill at any moment leaves a resumable run.
+
+Two levels (docs/training.md):
+
+- **Full** (``checkpoint/``, not committed): every network with its target, the optimisers,
+  alpha, both buffers, the object table, the sampler and task RNG states and the progress.
+  A checkpoint is written into a fresh ``ckpt-<n>`` folder and then published by atomically
+  replacing ``checkpoint/LATEST``; a kill mid-write leaves the previous one in force.
+- **Committed** (``resume.safetensors`` + ``progress.json`` beside ``policy.safetensors``):
+  the latest actor, critics and alpha. A resume from these alone (another machine) rebuilds
+  the targets from the critics, starts fresh optimisers and refills the buffers from
+  rollouts; it loses the buffers' content, Adam's moments and the targets' lag.
+
+Nothing is loaded with pickle: weights are safetensors, buffers ``np.load(allow_pickle=False)``,
+the rest JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from curate.errors import CurateError
+
+
+def write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=_jsonable) + "\n")
+    os.replace(tmp, path)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, tuple | set):
+        return list(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def _save_tensors(state: dict[str, torch.Tensor], path: Path) -> None:
+    from safetensors.torch import save_file
+
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(tmp))
+    os.replace(tmp, path)
+
+
+def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CurateError(f"{path}: unreadable weights ({e})") from e
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer, prefix: str) -> dict[str, torch.Tensor]:
+    """Adam's per-parameter state as flat tensors: ``<prefix>.<param index>.<key>``."""
+    out = {}
+    for pid, st in sorted(opt.state_dict()["state"].items()):
+        for k, v in st.items():
+            out[f"{prefix}.{pid}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+    return out
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], prefix: str) -> None:
+    sd = opt.state_dict()
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, v in tensors.items():
+        if key.startswith(prefix + "."):
+            pid, k = key[len(prefix) + 1:].split(".", 1)
+            state.setdefault(int(pid), {})[k] = v
+    sd["state"] = state
+    opt.load_state_dict(sd)
+
+
+# ------------------------------------------------------------------------------------------
+def save_policy(tr: Any) -> None:
+    """The actor (and end-to-end encoder) as the shipped ``policy.safetensors``."""
+    state = {f"actor.{k}": v for k, v in tr.sac.actor.state_dict().items()}
+    if tr.sac.encoder is not None:
+        state.update({f"encoder.{k}": v for k, v in tr.sac.encoder.state_dict().items()})
+    _save_tensors(state, tr.out / "policy.safetensors")
+
+
+def _committed_state(tr: Any) -> dict[str, torch.Tensor]:
+    s = tr.sac
+    state = {f"actor.{k}": v for k, v in s.actor.state_dict().items()}
+    state.update({f"q1.{k}": v for k, v in s.q1.state_dict().items()})
+    state.update({f"q2.{k}": v for k, v in s.q2.state_dict().items()})
+    state["log_alpha"] = s.log_alpha.detach().reshape(1)
+    if s.encoder is not None:
+        state.update({f"encoder.{k}": v for k, v in s.encoder.state_dict().items()})
+    return state
+
+
+def _progress_dict(tr: Any) -> dict[str, Any]:
+    import time
+
+    p = tr.progress
+    p.elapsed_s = tr.elapsed()
+    tr._t0 = time.monotonic()
+    p.sampler_rng = tr.sampler.rng.bit_generator.state
+    p.task_rng = tr.task_rng.bit_generator.state
+    return dataclasses.asdict(p)
+
+
+def save(tr: Any) -> None:
+    """A full checkpoint plus the committed files; atomic at every level."""
+    import time
+
+    ck = tr.out / "checkpoint"
+    ck.mkdir(parents=True, exist_ok=True)
+    prog = _progress_dict(tr)
+    n = int(time.time() * 1000)
+    tmp = ck / f"tmp-{os.getpid()}-{n}"
+    tmp.mkdir()
+    s = tr.sac
+    state = {f"sac.{k}": v for k, v in s.state_dict().items()}
+    for name, opt in s.optimizers().items():
+        state.update(_optimizer_tensors(opt, f"opt.{name}"))
+    _save_tensors(state, tmp / "state.safetensors")
+    arrays = {f"self.{k}": v for k, v in tr.self_buf.state_dict().items()}
+    arrays.update({f"pre.{k}": v for k, v in tr.pre_buf.state_dict().items()})
+    arrays.update(tr.table.state_dict())
+    with open(tmp / "buffers.npz", "wb") as fh:
+        np.savez(fh, **arrays)
+    write_json(tmp / "progress.json", prog)
+    final = ck / f"ckpt-{n}"
+    os.replace(tmp, final)
+    latest = ck / "LATEST"
+    tl = ck / f"LATEST.tmp{os.getpid()}"
+    tl.write_text(final.name + "\n")
+    os.replace(tl, latest)
+    for old in ck.iterdir():
+        if old.name not in (final.name, "LATEST") and (old.name.startswith("ckpt-") or old.name.startswith("tmp-")):
+            shutil.rmtree(old, ignore_errors=True)
+    _save_tensors(_committed_state(tr), tr.out / "resume.safetensors")
+    write_json(tr.out / "progress.json", prog)
+    plot_curve(tr)
+
+
+def _apply_progress(tr: Any, d: dict[str, Any]) -> None:
+    from curate.rl.train import Progress
+
+    fields = {f.name for f in dataclasses.fields(Progress)}
+    tr.progress = Progress(**{k: v for k, v in d.items() if k in fields})
+    if tr.progress.sampler_rng:
+        tr.sampler.rng.bit_generator.state = tr.progress.sampler_rng
+    if tr.progress.task_rng:
+        tr.task_rng.bit_generator.state = tr.progress.task_rng
+
+
+def load(tr: Any) -> str:
+    """Resume ``tr`` from its run folder: the full checkpoint if there is one, else the
+    committed files. Returns which ("full" or "committed")."""
+    ck = tr.out / "checkpoint"
+    latest = ck / "LATEST"
+    if latest.is_file():
+        folder = ck / latest.read_text().strip()
+        state = _load_tensors(folder / "state.safetensors")
+        sac_state = {k[4:]: v for k, v in state.items() if k.startswith("sac.")}
+        tr.sac.load_state_dict(sac_state)
+        for name, opt in tr.sac.optimizers().items():
+            _load_optimizer(opt, state, f"opt.{name}")
+        with np.load(folder / "buffers.npz", allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        tr.self_buf.load_state_dict({k[5:]: v for k, v in arrays.items() if k.startswith("self.")})
+        tr.pre_buf.load_state_dict({k[4:]: v for k, v in arrays.items() if k.startswith("pre.")})
+        tr.table.load_state_dict(arrays)
+        _apply_progress(tr, json.loads((folder / "progress.json").read_text()))
+        return "full"
+    committed = tr.out / "resume.safetensors"
+    if not committed.is_file() or not (tr.out / "progress.json").is_file():
+        raise CurateError(f"{tr.out}: nothing to resume (no checkpoint/LATEST and no resume.safetensors + progress.json)")
+    state = _load_tensors(committed)
+    s = tr.sac
+    for name, net in (("actor", s.actor), ("q1", s.q1), ("q2", s.q2), ("encoder", s.encoder)):
+        if net is not None:
+            net.load_state_dict({k[len(name) + 1:]: v for k, v in state.items() if k.startswith(name + ".")})
+    s.q1_target.load_state_dict(s.q1.state_dict())
+    s.q2_target.load_state_dict(s.q2.state_dict())
+    with torch.no_grad():
+        s.log_alpha.copy_(state["log_alpha"].reshape(()))
+    _apply_progress(tr, json.loads((tr.out / "progress.json").read_text()))
+    # The buffers are gone: a finished warm start or stage still counts as done, the
+    # buffers refill from rollouts (the demonstrations are not replayed).
+    return "committed"
+
+
+def save_snapshot(tr: Any, name: str) -> None:
+    """The networks at a stage boundary (stage 2 starts from the stage-1 weights)."""
+    _save_tensors({k: v for k, v in tr.sac.state_dict().items()}, tr.out / f"snapshot-{name}.safetensors")
+
+
+def load_snapshot(tr: Any, name: str) -> None:
+    tr.sac.load_state_dict(_load_tensors(tr.out / f"snapshot-{name}.safetensors"))
+
+
+def plot_curve(tr: Any) -> None:
+    """curve.png: training success (moving mean over 50 episodes) and validation S."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = tr.out / "episodes.jsonl"
+    if not path.is_file():
+        return
+    rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    rows = [r for r in rows if not r.get("demo") and r.get("stage") in ("1", "pre", "2")]
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    if rows:
+        s = np.array([float(r["success"]) for r in rows])
+        k = min(50, len(s))
+        mov = np.convolve(s, np.ones(k) / k, mode="valid") * 100
+        ax.plot(np.arange(k - 1, len(s)), mov, lw=1, label="train S (last 50 episodes)")
+        starts = {}
+        for i, r in enumerate(rows):
+            starts.setdefault(r["stage"], i)
+        for st, i in starts.items():
+            ax.axvline(i, color="grey", lw=0.5)
+            ax.text(i, 101, f"stage {st}", fontsize=7)
+    h = tr.progress.history
+    if h:
+        ax.plot([x["episodes"] for x in h], [x["val_S"] for x in h], "o-", ms=3, label="validation S")
+        if tr.progress.passive_val is not None:
+            ax.axhline(tr.progress.passive_val, color="tab:red", ls="--", lw=1, label="passive (validation)")
+    ax.set_xlabel("training episode")
+    ax.set_ylabel("S (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(tr.out / "curve.png", dpi=100, metadata={"Software": "curate"})
+    plt.close(fig)

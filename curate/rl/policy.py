@@ -1,0 +1,110 @@
+"""Acting with a trained actor: the policy ``curate eval --policy policies/NAME`` runs.
+
+``load_policy(path)`` reads ``config.json`` and ``policy.safetensors`` of a policy folder
+(never pickle) and returns a :class:`SACPolicy`. Deterministic by default: the action is the
+squashed mean, on CPU, so the same observation always gives the same action. Gym users::
+
+    import gymnasium, curate
+    from curate.rl import load_policy
+    pi = load_policy("policies/pin4x4-sac")
+    env = gymnasium.make("curate/PinPression-v0", manifest=..., split="test", **pi.env_overrides)
+    obs, info = env.reset(seed=0)
+    pi.reset(0); pi.begin_episode(info)
+    obs, r, term, trunc, info = env.step(pi.act(obs))
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from curate.errors import CurateError
+from curate.rl.networks import Actor, ObsLayout
+
+
+class SACPolicy:
+    """An actor as a :class:`curate.baselines.Policy` (``act(obs) -> action``)."""
+
+    gripper = "pin"
+
+    def __init__(self, actor: Actor, name: str = "sac", deterministic: bool = True,
+                 encoder: torch.nn.Module | None = None, env_overrides: dict[str, Any] | None = None):
+        self.actor = actor.eval()
+        self.layout: ObsLayout = actor.layout
+        self.name = name
+        self.deterministic = deterministic
+        self.encoder = encoder.eval() if encoder is not None else None
+        self.env_overrides = dict(env_overrides or {})
+        """EnvConfig fields the policy was trained with that are not physics (the encoder)."""
+        self._gen = torch.Generator().manual_seed(0)
+        self._feature: torch.Tensor | None = None
+
+    def reset(self, seed: int | None) -> None:
+        self._gen = torch.Generator().manual_seed(int(seed or 0) % (2**63))
+        self._feature = None
+
+    def begin_episode(self, info: dict[str, Any]) -> None:
+        """End-to-end policies encode the episode's point cloud once, here."""
+        if self.encoder is not None and info.get("pointcloud") is not None:
+            pts = torch.as_tensor(np.asarray(info["pointcloud"], np.float32))[None]
+            with torch.no_grad():
+                self._feature = self.encoder(pts)[0]
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """obs (obs_size,) float32 -> action (n_pins + 2,) float32 in env units."""
+        x = torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1)
+        if x.shape[1] != self.layout.size:
+            raise CurateError(f"policy {self.name} expects observations of {self.layout.size} values, got {x.shape[1]}")
+        if self._feature is not None:
+            fs = self.layout.feature_slice
+            x = x.clone()
+            x[0, fs] = self._feature
+        u, _, mean_u = self.actor.sample(x, generator=self._gen)
+        a = self.layout.from_unit(mean_u if self.deterministic else u)
+        return a[0].numpy().astype(np.float32)
+
+
+def actor_from_config(cfg: dict[str, Any]) -> Actor:
+    """An untrained actor with the architecture recorded in a policy's config.json."""
+    from curate.rl.ablations import get_ablation
+
+    lay = ObsLayout(**cfg["layout"])
+    mask = lay.input_mask(get_ablation(cfg["train"]["ablation"]).drop)
+    return Actor(lay, int(cfg["sac"]["hidden"]), mask)
+
+
+def load_policy(path: str | Path, deterministic: bool = True) -> SACPolicy:
+    """The trained policy in folder ``path`` (``config.json`` + ``policy.safetensors``)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    p = Path(path)
+    cfg_path, w_path = p / "config.json", p / "policy.safetensors"
+    for f in (cfg_path, w_path):
+        if not f.is_file():
+            raise CurateError(f"{p}: not a policy folder ({f.name} missing)")
+    try:
+        cfg = json.loads(cfg_path.read_text())
+        actor = actor_from_config(cfg)
+        state = load_file(str(w_path))
+    except (json.JSONDecodeError, KeyError, SafetensorError, OSError) as e:
+        raise CurateError(f"{w_path}: cannot load the policy ({e})") from e
+    actor_state = {k[len("actor."):]: v for k, v in state.items() if k.startswith("actor.")}
+    try:
+        actor.load_state_dict(actor_state)
+    except RuntimeError as e:
+        raise CurateError(f"{w_path}: weights do not match config.json ({e})") from e
+    encoder = None
+    enc_state = {k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")}
+    if enc_state:
+        from curate.rl.encoders import DGCNN
+
+        encoder = DGCNN(**cfg["end_to_end"]["encoder"])
+        encoder.load_state_dict(enc_state)
+    overrides = {"encoder": cfg["env"]["encoder"]} if cfg.get("env", {}).get("encoder") else {}
+    return SACPolicy(actor, name=p.name, deterministic=deterministic, encoder=encoder, env_overrides=overrides)

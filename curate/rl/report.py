@@ -1,0 +1,130 @@
+"""The comparison table of a trained policy: the policy beside the baselines on the same
+objects, seeds and settings, with paired tests (``eval.json`` / ``eval.md`` of a policy folder).
+
+    python -m curate.rl.report --policy policies/NAME --manifest M \
+        [--splits test tag:chal-h tag:chal-t] [--baselines passive wsg50 random] \
+        [--episodes-per-object K] [--yaw-range-deg Y] [--workers 2]
+
+Every row runs ``curate.eval.evaluate`` with the same ``EnvConfig`` (the documented physics;
+only the gripper differs for the WSG50, and the encoder the policy was trained with), the
+same run seed and so the same episode seeds and yaws. Each baseline is then paired with the
+policy episode by episode (``curate.compare``): wins, losses, exact McNemar p and the paired
+difference in S with its interval. The per-episode tables are kept under ``eval/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from curate.errors import CurateError
+
+
+def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str], baselines: list[str],
+                  episodes_per_object: int = 1, yaw_range_deg: float = 0.0, workers: int = 2, seed: int = 0,
+                  log_policy: bool = True, progress: bool = True) -> dict[str, Any]:
+    """Evaluate the policy and the baselines on each split; write eval.json, eval.md and the
+    per-run tables into the policy folder. Returns the eval.json document."""
+    from curate.baselines import get_policy
+    from curate.compare import compare_tables
+    from curate.eval import evaluate, run_name
+    from curate.metrics import write_table
+    from curate.sim.env import EnvConfig
+
+    pdir = Path(policy)
+    if not pdir.is_dir():
+        raise CurateError(f"{pdir}: not a policy folder")
+    out_dir = pdir / "eval"
+    doc: dict[str, Any] = {
+        "policy": pdir.name, "manifest": str(manifest), "episodes_per_object": episodes_per_object,
+        "yaw_range_deg": yaw_range_deg, "seed": seed, "splits": {},
+    }
+    pol = get_policy(str(pdir))
+    for split in splits:
+        rows: dict[str, Any] = {}
+        paths: dict[str, Path] = {}
+        for name in [str(pdir), *baselines]:
+            gripper = get_policy(name).gripper
+            cfg = EnvConfig(gripper=gripper, yaw_range_deg=yaw_range_deg)
+            if name == str(pdir):
+                cfg = dataclasses.replace(cfg, **pol.env_overrides)
+            label = pdir.name if name == str(pdir) else name
+            log_dir = None
+            if log_policy and name == str(pdir):
+                log_dir = Path("logs") / run_name(label, split, seed, Path(manifest).name.split(".")[0])
+            table, _ = evaluate(manifest, split, name, config=cfg, episodes_per_object=episodes_per_object,
+                                workers=workers, seed=seed, log_dir=log_dir, progress=progress)
+            path = out_dir / f"{split.replace(':', '-')}-{label}.json"
+            write_table(table, path)
+            paths[label] = path
+            rows[label] = {k: table["overall"].get(k) for k in ("n", "S", "S_ci", "Q1", "T", "GwL", "GtL")}
+            if log_dir is not None:
+                rows[label]["logs"] = str(log_dir)
+        paired = {}
+        for b in baselines:
+            c = compare_tables(paths[pdir.name], paths[b])
+            paired[b] = c["overall"]
+        doc["splits"][split] = {"rows": rows, "paired_vs": paired, "env": dataclasses.asdict(EnvConfig(yaw_range_deg=yaw_range_deg))}
+    (pdir / "eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    (pdir / "eval.md").write_text(to_markdown(doc))
+    return doc
+
+
+def _pct(v: Any) -> str:
+    return "–" if v is None else f"{v:.1f}"
+
+
+def to_markdown(doc: dict[str, Any]) -> str:
+    """The eval.json document as Markdown tables, one per split."""
+    lines = [f"# {doc['policy']}: evaluation", "",
+             f"Manifest `{doc['manifest']}`, {doc['episodes_per_object']} episode(s) per object, "
+             f"yaw uniform in ±{doc['yaw_range_deg']:g}°, run seed {doc['seed']}; every row ran the same "
+             "episodes (objects, seeds, yaws) under the physics of docs/physics.md.", ""]
+    for split, block in doc["splits"].items():
+        lines += [f"## {split}", "", "| policy | n | S (%) | S 95% CI | Q1 | T (s) | GwL (%) | GtL (%) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for name, r in block["rows"].items():
+            ci = r.get("S_ci") or [None, None]
+            q1 = "–" if r.get("Q1") is None else f"{r['Q1']:.3f}"
+            t = "–" if r.get("T") is None else f"{r['T']:.2f}"
+            lines.append(f"| {name} | {r['n']} | {_pct(r['S'])} | [{_pct(ci[0])}, {_pct(ci[1])}] | {q1} | {t} | "
+                         f"{_pct(r.get('GwL'))} | {_pct(r.get('GtL'))} |")
+        lines += ["", f"Paired with {doc['policy']} (wins = the policy held and the baseline dropped):", "",
+                  "| baseline | wins | losses | ties | S diff (points) | 95% CI | McNemar p |", "|---|---|---|---|---|---|---|"]
+        for b, c in block["paired_vs"].items():
+            lines.append(f"| {b} | {c['wins']} | {c['losses']} | {c['ties']} | {c['diff']:+.1f} | "
+                         f"[{c['diff_ci'][0]:+.1f}, {c['diff_ci'][1]:+.1f}] | {c['p_mcnemar']:.3g} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m curate.rl.report", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--manifest", required=True)
+    ap.add_argument("--splits", nargs="+", default=["test", "tag:chal-h", "tag:chal-t"])
+    ap.add_argument("--baselines", nargs="+", default=["passive", "wsg50", "random"])
+    ap.add_argument("--episodes-per-object", type=int, default=1)
+    ap.add_argument("--yaw-range-deg", type=float, default=0.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-log", dest="log", action="store_false", help="no MCAP logs of the policy's episodes")
+    a = ap.parse_args(argv)
+    try:
+        doc = policy_report(a.policy, a.manifest, splits=a.splits, baselines=a.baselines,
+                            episodes_per_object=a.episodes_per_object, yaw_range_deg=a.yaw_range_deg,
+                            workers=a.workers, seed=a.seed, log_policy=a.log)
+    except CurateError as e:
+        print(f"report: error: {e}", file=sys.stderr)
+        return 2
+    print(to_markdown(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

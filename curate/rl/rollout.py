@@ -1,0 +1,240 @@
+"""Rollout workers: separate processes that run the env and send transitions to the learner.
+
+The learner (main process) puts :class:`Task` s on one queue; each worker takes the next,
+runs one episode and answers with an :class:`EpisodeOut`. Weights travel as a safetensors
+file the learner rewrites atomically (``publish_weights``); a worker reloads it when a task
+asks for a newer version than it holds, so a weight update costs one file read per worker.
+
+Seeds: each episode's env and policy seeds are in its task (the learner derives them from
+the run seed, the stage and the episode number), and each worker's own seed is recorded; so
+an episode's outcome depends only on its task and the weights version it ran with.
+
+``workers=0`` runs the same code in the learner's process (tests, debugging).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import queue
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from curate.rl.networks import ObsLayout
+
+
+@dataclass
+class WorkerSpec:
+    """What every worker needs to build its env and actor."""
+
+    manifest: str
+    split: str
+    env: dict[str, Any]
+    """EnvConfig fields (as a dict)."""
+    layout: dict[str, Any]
+    hidden: int
+    drop: tuple[str, ...]
+    weights_path: str
+    log_dir: str
+    """MCAP folder for the sampled training episodes ('' = none)."""
+    encoder: dict[str, Any] | None = None
+    """DGCNN arguments in the end-to-end mode (the weights file then holds ``encoder.*``)."""
+
+
+@dataclass
+class Task:
+    """One episode to run."""
+
+    episode: int
+    stage: str
+    object_id: str
+    seed: int
+    mode: str
+    """Env mode: gtl | gwl | chi1_0 | chi1_1."""
+    policy: str = "sac"
+    """``sac`` (the stochastic actor) or ``scripted:<strategy>``."""
+    version: int = 0
+    """Weights version the episode needs at least (sac only)."""
+    log: bool = False
+    """Write this episode to MCAP."""
+    yaw: float | None = None
+    """Object yaw in degrees (None: the env's seeded draw in its yaw range)."""
+
+
+@dataclass
+class EpisodeOut:
+    """A finished episode: its compact transitions and its result record."""
+
+    task: Task
+    obs: np.ndarray
+    """(T, compact) float32."""
+    next_obs: np.ndarray
+    action: np.ndarray
+    """(T, A) float32."""
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    """Per step: the info values the reward needs, plus done."""
+    result: dict[str, Any] = field(default_factory=dict)
+    version: int = 0
+    worker: int = 0
+
+
+_INFO_KEYS = ("success", "Q1", "T_grasp", "T_lift", "pin_movement_m", "r_grasp", "r_effici", "mode")
+
+
+class Runner:
+    """One worker's env and actor (also used in-process with ``workers=0``)."""
+
+    def __init__(self, spec: WorkerSpec, worker: int, worker_seed: int):
+        import torch
+
+        from curate.rl.networks import Actor
+        from curate.sim.env import EnvConfig, PinPressionEnv
+
+        torch.set_num_threads(1)
+        self.spec = spec
+        self.worker = worker
+        self.worker_seed = worker_seed
+        self.layout = ObsLayout(**spec.layout)
+        self.env = PinPressionEnv(spec.manifest, split=spec.split, config=EnvConfig(**spec.env))
+        self.actor = Actor(self.layout, spec.hidden, self.layout.input_mask(spec.drop))
+        self.encoder = None
+        if spec.encoder is not None:
+            from curate.rl.encoders import DGCNN
+
+            self.encoder = DGCNN(**spec.encoder)
+        self.version = -1
+
+    def _load(self, need: int) -> None:
+        from safetensors.torch import load_file
+
+        if self.version >= need:
+            return
+        state = load_file(self.spec.weights_path)
+        version = int(state.pop("version").item())
+        self.actor.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("actor.")})
+        if self.encoder is not None:
+            self.encoder.load_state_dict({k[8:]: v for k, v in state.items() if k.startswith("encoder.")})
+        self.version = version
+
+    def run(self, task: Task) -> EpisodeOut:
+        from curate.eval import _writer_factory, run_episode
+        from curate.rl.policy import SACPolicy
+        from curate.rl.scripted import ScriptedPolicy
+
+        self.env.config = dataclasses.replace(self.env.config, mode=task.mode)
+        if task.policy in ("sac", "sac-mean"):
+            self._load(task.version)
+            policy: Any = SACPolicy(self.actor, deterministic=task.policy == "sac-mean", encoder=self.encoder)
+        else:
+            policy = ScriptedPolicy(task.policy.split(":", 1)[1])
+        obs_l, next_l, act_l, infos = [], [], [], []
+
+        def on_step(obs, action, reward, next_obs, terminated, info):
+            obs_l.append(self.layout.compact(obs))
+            next_l.append(self.layout.compact(next_obs))
+            act_l.append(np.asarray(action, np.float32))
+            infos.append({**{k: info.get(k) for k in _INFO_KEYS}, "done": bool(terminated)})
+
+        factory = None
+        meta = None
+        if task.log and self.spec.log_dir:
+            factory = _writer_factory(Path(self.spec.log_dir))
+            meta = {"policy": task.policy if task.policy != "sac" else f"sac@{self.version}",
+                    "stage": task.stage, "mode": task.mode, "split": self.spec.split,
+                    "manifest_path": str(self.spec.manifest), "env_config": self.spec.env,
+                    "log_hz": 20.0, "worker": self.worker, "worker_seed": self.worker_seed}
+        result = run_episode(self.env, policy, task.object_id, task.seed, task.episode, factory, meta,
+                             on_step=on_step, yaw_deg=task.yaw)
+        return EpisodeOut(task, np.stack(obs_l), np.stack(next_l), np.stack(act_l), infos, result,
+                          self.version if task.policy.startswith("sac") else -1, self.worker)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _worker_main(spec: WorkerSpec, worker: int, worker_seed: int, tasks: Any, results: Any) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    runner = Runner(spec, worker, worker_seed)
+    try:
+        while True:
+            task = tasks.get()
+            if task is None:
+                break
+            try:
+                results.put(runner.run(task))
+            except Exception as e:  # one bad episode must not kill the run: report it
+                results.put(("error", task, f"{type(e).__name__}: {e}"))
+    finally:
+        runner.close()
+
+
+class RolloutPool:
+    """``n`` worker processes (spawned), or the learner's own process when ``n`` is 0."""
+
+    def __init__(self, spec: WorkerSpec, n: int, worker_seeds: list[int]):
+        self.spec = spec
+        self.n = n
+        self.in_flight = 0
+        if n == 0:
+            self._local = Runner(spec, 0, worker_seeds[0])
+            self._done: list[EpisodeOut] = []
+            return
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self.tasks = ctx.Queue()
+        self.results = ctx.Queue()
+        self.procs = [ctx.Process(target=_worker_main, args=(spec, i, worker_seeds[i], self.tasks, self.results), daemon=True)
+                      for i in range(n)]
+        for p in self.procs:
+            p.start()
+
+    def submit(self, task: Task) -> None:
+        self.in_flight += 1
+        if self.n == 0:
+            self._done.append(self._local.run(task))
+        else:
+            self.tasks.put(task)
+
+    def get(self, timeout: float = 600.0) -> EpisodeOut:
+        """The next finished episode (raises RuntimeError if a worker reported an error)."""
+        if self.n == 0:
+            out: Any = self._done.pop(0)
+        else:
+            try:
+                out = self.results.get(timeout=timeout)
+            except queue.Empty:
+                dead = [i for i, p in enumerate(self.procs) if not p.is_alive()]
+                raise RuntimeError(f"no episode from the rollout workers in {timeout:.0f} s (dead workers: {dead})") from None
+        self.in_flight -= 1
+        if isinstance(out, tuple) and out and out[0] == "error":
+            raise RuntimeError(f"rollout worker failed on {out[1]}: {out[2]}")
+        return out
+
+    def close(self) -> None:
+        if self.n == 0:
+            self._local.close()
+            return
+        for _ in self.procs:
+            self.tasks.put(None)
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.terminate()
+
+
+def publish_weights(path: Path, version: int, actor: Any, encoder: Any = None) -> None:
+    """Write the actor (and encoder) for the workers, atomically (tmp + rename)."""
+    import torch
+    from safetensors.torch import save_file
+
+    state = {f"actor.{k}": v.detach().contiguous() for k, v in actor.state_dict().items()}
+    if encoder is not None:
+        state.update({f"encoder.{k}": v.detach().contiguous() for k, v in encoder.state_dict().items()})
+    state["version"] = torch.tensor([version], dtype=torch.int64)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    save_file(state, str(tmp))
+    os.replace(tmp, path)

@@ -1,0 +1,91 @@
+"""Scripted pin strategies, used to warm-start the trainer (a documented deviation from the
+paper, after IBS-Grasping's expert actions) and as reference points in the model card.
+
+Each strategy reads the observation alone (stage and step one-hots, pin distances and
+extensions), so it is a :class:`curate.baselines.Policy` that any env and logger can run.
+
+- ``rows``: which pin rows extend (0 is the bottom row; None = all).
+- ``press_m``: None extends the chosen pins to full travel; a value sends each pin to its ray
+  distance plus ``press_m`` (a pin whose ray misses ends at full travel).
+- ``ground_steps``: ground adjustments before chi1 fires (the pins need about 0.22 s of a
+  0.25 s step to cross the gap, so a second step lets them press before the lift).
+- ``air_steps``: 0 lifts grasp-then-lift (chi1 and chi2 together); n > 0 lifts grasp-while-
+  lift and keeps re-aiming the pins at ``press_m`` (or ``air_press_m``) past the surface for n
+  air steps before chi2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from curate.sim.env import STAGES, grid_from_observation_size, split_observation
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """One scripted grasp; see the module docstring for the fields."""
+
+    name: str
+    rows: tuple[int, ...] | None = None
+    press_m: float | None = None
+    ground_steps: int = 1
+    air_steps: int = 0
+    air_press_m: float = 0.01
+
+
+STRATEGIES: dict[str, Strategy] = {s.name: s for s in (
+    Strategy("all-1", ground_steps=1),          # the passive baseline
+    Strategy("all-2", ground_steps=2),
+    Strategy("all-3", ground_steps=3),
+    Strategy("bottom1-2", rows=(0,), ground_steps=2),
+    Strategy("bottom2-2", rows=(0, 1), ground_steps=2),
+    Strategy("bottom3-2", rows=(0, 1, 2), ground_steps=2),
+    Strategy("press10-2", press_m=0.010, ground_steps=2),
+    Strategy("press25-2", press_m=0.025, ground_steps=2),
+    Strategy("all-2-air2", ground_steps=2, air_steps=2, air_press_m=0.01),
+    Strategy("all-2-air4", ground_steps=2, air_steps=4, air_press_m=0.02),
+    Strategy("bottom2-2-air2", rows=(0, 1), ground_steps=2, air_steps=2, air_press_m=0.01),
+)}
+
+
+class ScriptedPolicy:
+    """A :class:`Strategy` as a policy (``name`` is ``scripted:<strategy>``)."""
+
+    gripper = "pin"
+
+    def __init__(self, strategy: Strategy | str):
+        self.strategy = STRATEGIES[strategy] if isinstance(strategy, str) else strategy
+        self.name = f"scripted:{self.strategy.name}"
+        self._air = 0
+
+    def reset(self, seed: int | None) -> None:
+        self._air = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        s = self.strategy
+        obs = np.asarray(obs, dtype=np.float32)
+        grid = grid_from_observation_size(obs.shape[-1])
+        parts = split_observation(obs, grid)
+        n = 2 * grid * grid
+        travel = 0.055
+        stage = STAGES[int(np.argmax(parts["stage"]))]
+        step = int(np.argmax(parts["step"]))
+        slot = np.arange(n) % (grid * grid)
+        row = slot // grid
+        active = np.ones(n, bool) if s.rows is None else np.isin(row, s.rows)
+        press = s.press_m if stage == "ground" else (s.press_m if s.press_m is not None else s.air_press_m)
+        if press is None:
+            pins = np.where(active, travel, 0.0)
+        else:
+            reach = parts["pin_extension"] + parts["pin_distance"] + press
+            pins = np.where(active, np.clip(reach, 0.0, travel), 0.0)
+        chi1 = chi2 = 0.0
+        if stage == "ground" and step + 1 >= s.ground_steps:
+            chi1 = 1.0
+            chi2 = 1.0 if s.air_steps == 0 else 0.0
+        elif stage == "air":
+            self._air += 1
+            chi2 = 1.0 if self._air >= s.air_steps else 0.0
+        return np.concatenate([pins, [chi1, chi2]]).astype(np.float32)

@@ -1,0 +1,640 @@
+"""``curate train``: the paper's SAC curriculum on a curated manifest.
+
+Stages (docs/training.md), each resumable:
+
+1. ``1``: grasp-then-lift only (env mode ``gtl``), into the self-exploration FIFO buffer.
+2. ``pre``: from the stage-1 weights, an air-only policy (mode ``chi1_1``) trains on its own
+   experience; its last ``pre_buffer`` transitions become the fixed pre-collected buffer, and
+   the stage-1 weights are restored afterwards.
+3. ``2``: mixed grasp-then-lift and grasp-while-lift (mode ``gwl``) from the stage-1 buffer
+   plus the pre-collected one, sampled in proportion to their capacities.
+
+Warm start (on by default, ``--warm-start none`` turns it off; a documented deviation from
+the paper, after IBS-Grasping's expert actions): before stage 1, scripted strategies
+(``curate.rl.scripted``) run on the train objects; all their transitions go into the FIFO
+buffer flagged as demonstrations, and the actor is first cloned on the most reliable
+strategy per object.
+
+The run folder (``--out``) holds ``config.json``, ``policy.safetensors`` (the best actor by
+validation), ``resume.safetensors`` + ``progress.json`` (enough to go on from committed files
+alone), ``checkpoint/`` (full state: targets, optimisers, buffers; not committed), ``tb/``
+(TensorBoard), ``episodes.jsonl`` (every training episode), ``mcap/`` (a sampled share of
+training episodes), ``curve.png`` and the final ``eval.json`` / ``eval.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import signal
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from curate.errors import CurateError
+from curate.seeding import derive_seed
+
+log = logging.getLogger(__name__)
+
+STAGE_ORDER = ("1", "pre", "2")
+STAGE_MODE = {"1": "gtl", "pre": "chi1_1", "2": "gwl"}
+
+
+@dataclass
+class TrainConfig:
+    """Settings of ``curate train`` (each field is a ``--flag``)."""
+
+    manifest: str = ""
+    """Built manifest to train on (its train split only)."""
+    out: str = ""
+    """Run folder, e.g. policies/pin4x4-sac."""
+    stage: str = "all"
+    """Stage to run: 1, pre, 2 or all (the curriculum in order)."""
+    steps: int = 6000
+    """Env transitions: over the whole curriculum with --stage all (split by stage_fractions),
+    else for the one stage."""
+    stage_fractions: list[float] = field(default_factory=lambda: [0.45, 0.15, 0.40])
+    """Shares of --steps for stages 1, pre, 2."""
+    workers: int = 2
+    """Rollout worker processes (0: run episodes in the learner's process)."""
+    seed: int = 0
+    """Run seed: worker, episode, object and sampler seeds derive from it."""
+    resume: bool = False
+    """Go on from the run folder's checkpoint (or from its committed weights alone)."""
+    ablation: str = "none"
+    """Row of the ablation table (curate.rl.ablations.ABLATIONS)."""
+    encoder: str = "geometric"
+    """Object feature: geometric, or a trained encoder folder (curate train-encoder)."""
+    end_to_end: bool = False
+    """Train a DGCNN inside SAC on the objects' point clouds (meant for GPU machines)."""
+    e2e_points: int = 512
+    """Points per cloud in the end-to-end mode."""
+    e2e_k: int = 20
+    """DGCNN neighbours in the end-to-end mode."""
+    split: str = "train"
+    """Split the episodes draw objects from."""
+    val_split: str = "unseen"
+    """Validation objects: a split name, or a prefix (``unseen`` takes every ``unseen:*``);
+    never trained on. '' disables validation."""
+    val_every: int = 1500
+    """Env transitions between validations (and best-policy saves)."""
+    val_yaws: list[float] = field(default_factory=lambda: [0.0, 30.0])
+    """Yaws (degrees) of the validation episodes, one episode per object and yaw."""
+    train_yaw_range_deg: float = 45.0
+    """Training episodes draw the object's yaw in +-this (augmentation; eval keeps the env's)."""
+    warm_start: str = "scripted"
+    """``scripted``: demonstrations of curate.rl.scripted fill the buffer first; ``none``."""
+    demo_yaws: list[float] = field(default_factory=lambda: [0.0, 40.0])
+    """Yaws of the scripted demonstrations (one episode per object, strategy and yaw)."""
+    bc_updates: int = 600
+    """Behaviour-cloning steps of the actor on the chosen demonstrations before SAC."""
+    critic_warmup_updates: int = 600
+    """Critic-only SAC updates on the demonstration buffer before the first rollout."""
+    self_buffer: int = 50000
+    """Capacity of the self-exploration FIFO buffer."""
+    pre_buffer: int = 5000
+    """Capacity of the fixed pre-collected buffer."""
+    utd: float = 1.0
+    """SAC updates per collected transition."""
+    learning_starts: int = 256
+    """Transitions in the buffers before updates begin."""
+    log_share: float = 0.02
+    """Share of training episodes written to MCAP (run folder mcap/)."""
+    checkpoint_s: float = 180.0
+    """Seconds between full checkpoints."""
+    final_eval: bool = True
+    """Evaluate the best policy on the test split at the end."""
+    tensorboard: bool = True
+    """Write TensorBoard scalars to tb/."""
+    progress: bool = True
+    """Progress bar on stderr."""
+
+
+# ------------------------------------------------------------------------------------------
+@dataclass
+class Progress:
+    """What a resume needs besides weights and buffers (saved as progress.json)."""
+
+    stage_steps: dict[str, int] = field(default_factory=lambda: {s: 0 for s in STAGE_ORDER})
+    stage_done: dict[str, bool] = field(default_factory=lambda: {s: False for s in STAGE_ORDER})
+    episodes: int = 0
+    updates: int = 0
+    version: int = 0
+    warm_started: bool = False
+    elapsed_s: float = 0.0
+    best_val: float = -1.0
+    best_val_return: float = -1e18
+    passive_val: float | None = None
+    first_beat_passive_s: float | None = None
+    history: list[dict[str, Any]] = field(default_factory=list)
+    sampler_rng: dict[str, Any] | None = None
+    task_rng: dict[str, Any] | None = None
+
+
+class Trainer:
+    """Runs the curriculum for one :class:`TrainConfig`."""
+
+    def __init__(self, cfg: TrainConfig, sac_cfg: Any = None, env_overrides: dict[str, Any] | None = None):
+        from curate.manifest import load_manifest
+        from curate.rl.ablations import get_ablation
+        from curate.rl.buffers import MixedSampler, ObjectTable, ReplayBuffer
+        from curate.rl.networks import ObsLayout
+        from curate.rl.sac import SAC, SACConfig
+        from curate.sim.env import EnvConfig, select_objects
+
+        if not cfg.manifest or not cfg.out:
+            raise CurateError("curate train needs --manifest and --out")
+        if cfg.stage not in ("all", *STAGE_ORDER):
+            raise CurateError(f"--stage must be one of all, 1, pre, 2, not {cfg.stage!r}")
+        self.cfg = cfg
+        self.ablation = get_ablation(cfg.ablation)
+        self.out = Path(cfg.out)
+        self.manifest_path = Path(cfg.manifest).resolve()
+        if not self.manifest_path.is_file():
+            raise CurateError(f"{self.manifest_path}: no such manifest")
+        self.manifest = load_manifest(self.manifest_path)
+        env_kw = dict(env_overrides or {})
+        env_kw.update(encoder=cfg.encoder, yaw_range_deg=cfg.train_yaw_range_deg)
+        self.env_config = EnvConfig(**env_kw)
+        self.env_config.validate()
+        self.layout = ObsLayout(grid=self.env_config.grid, max_steps=self.env_config.max_steps)
+        self.train_ids = [o["id"] for o in select_objects(self.manifest, cfg.split, str(self.manifest_path))]
+        self.val_ids = self._val_ids()
+        self.sac_cfg = sac_cfg or SACConfig()
+        self.table = ObjectTable()
+        self._fill_table()
+        encoder, points = self._end_to_end()
+        self.sac = SAC(self.layout, self.sac_cfg, self.layout.input_mask(self.ablation.drop), encoder, points)
+        self.self_buf = ReplayBuffer(cfg.self_buffer, self.layout)
+        self.pre_buf = ReplayBuffer(cfg.pre_buffer, self.layout)
+        self.sampler = MixedSampler([self.self_buf, self.pre_buf], self.table, self.layout,
+                                    derive_seed(cfg.seed, "sampler"))
+        self.task_rng = np.random.default_rng(derive_seed(cfg.seed, "tasks"))
+        self.progress = Progress()
+        self.recent: deque[dict[str, Any]] = deque(maxlen=50)
+        self._t0 = time.monotonic()
+        self._last_ckpt = time.monotonic()
+        self.tb: Any = None
+        self.pool: Any = None
+
+    # -- setup ---------------------------------------------------------------------------
+    def _val_ids(self) -> list[str]:
+        v = self.cfg.val_split
+        if not v:
+            return []
+        objs = self.manifest.get("objects") or []
+        ids = sorted(o["id"] for o in objs if (o.get("split") or "") == v or (o.get("split") or "").startswith(v + ":"))
+        return [i for i in ids if i not in set(self.train_ids)]
+
+    def _entries(self) -> dict[str, dict[str, Any]]:
+        return {o["id"]: o for o in self.manifest.get("objects") or []}
+
+    def _fill_table(self) -> None:
+        """Every train object's cached feature, computed once with the env's encoder."""
+        from curate.manifest import resolve_path
+        from curate.sim.encoder import get_encoder, object_feature
+
+        enc = get_encoder(self.env_config.encoder)
+        entries = self._entries()
+        cache = Path(self.env_config.feature_cache) if self.env_config.feature_cache else None
+        for oid in self.train_ids:
+            pc = resolve_path(self.manifest_path, entries[oid]["pointcloud"])
+            self.table.add(oid, object_feature(enc, pc, cache))
+
+    def _end_to_end(self) -> tuple[Any, Any]:
+        if not self.cfg.end_to_end:
+            return None, None
+        import torch
+
+        from curate.manifest import resolve_path
+        from curate.rl.encoders import DGCNN
+        from curate.sim.encoder import load_pointcloud
+
+        entries = self._entries()
+        clouds = []
+        for oid in self.table.ids:
+            pts, _ = load_pointcloud(resolve_path(self.manifest_path, entries[oid]["pointcloud"]))
+            rng = np.random.default_rng(derive_seed(self.cfg.seed, "e2e-points", oid))
+            keep = rng.choice(len(pts), self.cfg.e2e_points, replace=len(pts) < self.cfg.e2e_points)
+            clouds.append(pts[np.sort(keep)])
+        return DGCNN(**self.e2e_args()), torch.as_tensor(np.stack(clouds))
+
+    def e2e_args(self) -> dict[str, Any]:
+        return {"k": self.cfg.e2e_k}
+
+    # -- config record ---------------------------------------------------------------------
+    def config_record(self) -> dict[str, Any]:
+        from curate.eval import code_version
+        from curate.store import sha256_file
+
+        rec = {
+            "format": "curate-policy-v1",
+            "train": dataclasses.asdict(self.cfg),
+            "sac": dataclasses.asdict(self.sac_cfg),
+            "env": dataclasses.asdict(self.env_config),
+            "layout": dataclasses.asdict(self.layout),
+            "ablation": dataclasses.asdict(self.ablation),
+            "manifest": {"name": self.manifest.get("name"), "path": str(self.manifest_path),
+                         "sha256": sha256_file(self.manifest_path)},
+            "train_objects": self.train_ids,
+            "val_objects": self.val_ids,
+            "worker_seeds": self.worker_seeds(),
+            "code_version": code_version(),
+        }
+        if self.cfg.end_to_end:
+            rec["end_to_end"] = {"encoder": self.e2e_args(), "points": self.cfg.e2e_points}
+        return rec
+
+    def worker_seeds(self) -> list[int]:
+        return [derive_seed(self.cfg.seed, "worker", str(i)) for i in range(max(1, self.cfg.workers))]
+
+    # -- the run ---------------------------------------------------------------------------
+    def stages(self) -> list[str]:
+        if self.cfg.stage != "all":
+            return [self.cfg.stage]
+        out = []
+        if self.ablation.curriculum:
+            out.append("1")
+        if self.ablation.pre and self.ablation.mode is None:
+            out.append("pre")
+        out.append("2")
+        return out
+
+    def budgets(self) -> dict[str, int]:
+        st = self.stages()
+        if self.cfg.stage != "all":
+            return {st[0]: self.cfg.steps}
+        fr = dict(zip(STAGE_ORDER, self.cfg.stage_fractions))
+        total = sum(fr[s] for s in st)
+        return {s: int(round(self.cfg.steps * fr[s] / total)) for s in st}
+
+    def mode_for(self, stage: str) -> str:
+        return self.ablation.mode or STAGE_MODE[stage]
+
+    def run(self) -> dict[str, Any]:
+        from curate.rl import checkpoint as ck
+        from curate.rl.rollout import RolloutPool, WorkerSpec, publish_weights
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.cfg.resume:
+            ck.load(self)
+        elif (self.out / "progress.json").exists():
+            raise CurateError(f"{self.out}: a run is already there; pass --resume to go on, or choose another --out")
+        ck.write_json(self.out / "config.json", self.config_record())
+        if self.cfg.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(self.out / "tb"))
+        weights = self.out / "rollout.safetensors"
+        publish_weights(weights, self.progress.version, self.sac.actor, self.sac.encoder)
+        env_dict = dataclasses.asdict(self.env_config)
+        spec = WorkerSpec(str(self.manifest_path), "all", env_dict, dataclasses.asdict(self.layout),
+                          self.sac_cfg.hidden, self.ablation.drop, str(weights),
+                          str(self.out / "mcap") if self.cfg.log_share > 0 else "",
+                          self.e2e_args() if self.cfg.end_to_end else None)
+        self.pool = RolloutPool(spec, self.cfg.workers, self.worker_seeds())
+        old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            if self.progress.passive_val is None and self.val_ids:
+                self.progress.passive_val = self.validate(policy="scripted:all-1")["S"]
+            budgets = self.budgets()
+            for stage in self.stages():
+                if self.progress.stage_done[stage]:
+                    continue
+                self.run_stage(stage, budgets[stage])
+            self.validate_and_keep()
+            ck.save(self)
+        except KeyboardInterrupt:
+            log.warning("interrupted: writing a checkpoint")
+            ck.save(self)
+            raise
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
+            self.pool.close()
+            if self.tb is not None:
+                self.tb.close()
+        ck.plot_curve(self)
+        report = {"progress": dataclasses.asdict(self.progress)}
+        if self.cfg.final_eval:
+            report["eval"] = self.final_eval()
+        return report
+
+    # -- stages ----------------------------------------------------------------------------
+    def run_stage(self, stage: str, budget: int) -> None:
+        from tqdm import tqdm
+
+        from curate.rl import checkpoint as ck
+
+        p = self.progress
+        if stage == "1" and self.cfg.warm_start == "scripted" and not p.warm_started:
+            self.warm_start()
+        if stage == "pre" and p.stage_steps["pre"] == 0:
+            ck.save_snapshot(self, "stage1")
+        if stage == "2" and p.stage_steps["2"] == 0 and (self.out / "snapshot-stage1.safetensors").is_file():
+            ck.load_snapshot(self, "stage1")
+        fill = self.pre_buf if stage == "pre" else self.self_buf
+        learn = [self.pre_buf] if stage == "pre" else [self.self_buf, self.pre_buf]
+        self.sampler.buffers = learn
+        bar = tqdm(total=budget, initial=min(p.stage_steps[stage], budget), desc=f"stage {stage}",
+                   unit="step", disable=not self.cfg.progress, dynamic_ncols=True)
+        next_val = (p.stage_steps[stage] // self.cfg.val_every + 1) * self.cfg.val_every
+        try:
+            while p.stage_steps[stage] < budget:
+                while self.pool.in_flight < max(2, 2 * self.cfg.workers):
+                    self.pool.submit(self.make_task(stage))
+                out = self.pool.get()
+                n = self.add_episode(out, stage, fill)
+                bar.update(n)
+                self.learn(n)
+                if p.stage_steps[stage] >= next_val:
+                    next_val += self.cfg.val_every
+                    self.drain(stage, fill)
+                    self.validate_and_keep()
+                if time.monotonic() - self._last_ckpt > self.cfg.checkpoint_s:
+                    self.drain(stage, fill)
+                    ck.save(self)
+                bar.set_postfix(self.postfix(), refresh=False)
+            self.drain(stage, fill)
+        finally:
+            bar.close()
+        p.stage_done[stage] = True
+        ck.save(self)
+
+    def make_task(self, stage: str) -> Any:
+        from curate.rl.rollout import Task
+
+        p = self.progress
+        k = p.episodes + self.pool.in_flight
+        oid = self.train_ids[int(self.task_rng.integers(len(self.train_ids)))]
+        log_it = bool(self.task_rng.random() < self.cfg.log_share)
+        return Task(episode=k, stage=stage, object_id=oid, seed=derive_seed(self.cfg.seed, "train", str(k)),
+                    mode=self.mode_for(stage), version=p.version, log=log_it)
+
+    def drain(self, stage: str, fill: Any) -> None:
+        while self.pool.in_flight:
+            out = self.pool.get()
+            self.add_episode(out, stage, fill)
+
+    def rewards(self, out: Any, stage: str) -> np.ndarray:
+        from curate.rl.ablations import GRASP_ONLY, step_rewards
+
+        w = GRASP_ONLY if (self.ablation.reward_curriculum and stage == "1") else self.ablation.reward
+        return np.array([step_rewards(i, i["done"], w) for i in out.infos], dtype=np.float32)
+
+    def add_episode(self, out: Any, stage: str, fill: Any, demo: bool = False) -> int:
+        """Store an episode's transitions; log its result. Returns its length."""
+        row = self.table.row(out.task.object_id)
+        rew = self.rewards(out, stage)
+        for t in range(len(out.action)):
+            fill.add(out.obs[t], out.action[t], rew[t], out.next_obs[t], float(out.infos[t]["done"]), row, demo)
+        p = self.progress
+        n = len(out.action)
+        if not demo:
+            p.stage_steps[stage] += n
+            p.episodes += 1
+            self.recent.append(out.result)
+        rec = {"stage": stage, "demo": demo, "policy": out.task.policy, "version": out.version,
+               "worker": out.worker, **out.result}
+        with open(self.out / "episodes.jsonl", "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+        if self.tb is not None and not demo:
+            step = sum(p.stage_steps.values())
+            self.tb.add_scalar("episode/success", float(out.result["success"]), step)
+            self.tb.add_scalar("episode/return", float(out.result["return"]), step)
+            self.tb.add_scalar("episode/gwl", float(out.result["mode"] == "GwL"), step)
+        return n
+
+    def learn(self, new_transitions: int) -> None:
+        from curate.rl.rollout import publish_weights
+
+        if len(self.self_buf) + len(self.pre_buf) < self.cfg.learning_starts:
+            return
+        p = self.progress
+        n = max(1, int(round(self.cfg.utd * new_transitions)))
+        stats: dict[str, float] = {}
+        for _ in range(n):
+            stats = self.sac.update(self.sampler.sample(self.sac_cfg.batch_size))
+            p.updates += 1
+        p.version += 1
+        publish_weights(self.out / "rollout.safetensors", p.version, self.sac.actor, self.sac.encoder)
+        if self.tb is not None:
+            for k, v in stats.items():
+                self.tb.add_scalar(k, v, p.updates)
+
+    def postfix(self) -> dict[str, str]:
+        r = list(self.recent)
+        s = 100.0 * np.mean([x["success"] for x in r]) if r else 0.0
+        ret = np.mean([x["return"] for x in r]) if r else 0.0
+        gwl = 100.0 * np.mean([x["mode"] == "GwL" for x in r]) if r else 0.0
+        return {"S": f"{s:.0f}%", "ret": f"{ret:.0f}", "GwL": f"{gwl:.0f}%", "alpha": f"{self.sac.alpha:.3g}",
+                "val": f"{self.progress.best_val:.0f}%"}
+
+    # -- warm start ------------------------------------------------------------------------
+    def warm_start(self) -> None:
+        """Scripted demonstrations into the FIFO buffer, behaviour cloning on the chosen
+        strategy of each object, critic-only updates, then a first validation
+        (docs/training.md)."""
+        outs = self.demonstrations()
+        for o in outs:
+            self.add_episode(o, "1", self.self_buf, demo=True)
+        chosen = choose_demonstrations(outs)
+        summary = {oid: sorted(v) for oid, v in chosen.items()}
+        with open(self.out / "warm_start.json", "w") as fh:
+            json.dump({"episodes": len(outs), "success": float(np.mean([o.result["success"] for o in outs])),
+                       "chosen": summary}, fh, indent=1)
+        self.clone(outs, chosen)
+        self.sampler.buffers = [self.self_buf, self.pre_buf]
+        for _ in range(self.cfg.critic_warmup_updates):
+            self.sac.update(self.sampler.sample(self.sac_cfg.batch_size), update_actor=False)
+            self.progress.updates += 1
+        self.progress.warm_started = True
+        self.validate_and_keep()
+
+    def demonstrations(self) -> list[Any]:
+        """One scripted episode per train object, strategy and demo yaw; cached on disk by
+        everything that decides them, so ablation runs share one collection."""
+        from tqdm import tqdm
+
+        from curate.rl import demos
+        from curate.rl.rollout import Task
+        from curate.rl.scripted import STRATEGIES
+
+        tasks = []
+        for oid in self.train_ids:
+            for name in STRATEGIES:
+                for yaw_i, yaw in enumerate(self.cfg.demo_yaws):
+                    tasks.append(Task(episode=-1 - len(tasks), stage="demo", object_id=oid,
+                                      seed=derive_seed(self.cfg.seed, "demo", oid, name, str(yaw_i)),
+                                      mode="gwl", policy=f"scripted:{name}", yaw=float(yaw)))
+        key = demos.cache_key(self, tasks)
+        cached = demos.load(key, tasks)
+        if cached is not None:
+            return cached
+        for t in tasks:
+            self.pool.submit(t)
+        outs = [self.pool.get() for _ in tqdm(range(len(tasks)), desc="warm start", unit="ep",
+                                              disable=not self.cfg.progress)]
+        outs.sort(key=lambda o: -o.task.episode)
+        demos.save(key, outs)
+        return outs
+
+    def clone(self, outs: list[Any], chosen: dict[str, set[str]]) -> None:
+        """Behaviour cloning of the actor's mean on the chosen demonstrations."""
+        import torch
+
+        from curate.rl.buffers import MixedSampler, ReplayBuffer
+
+        picked = [o for o in outs if o.task.policy in chosen.get(o.task.object_id, ())]
+        n = sum(len(o.action) for o in picked)
+        if not n:
+            return
+        clone = ReplayBuffer(n, self.layout)
+        rew0 = np.zeros(2, np.float32)
+        for o in picked:
+            for t in range(len(o.action)):
+                clone.add(o.obs[t], o.action[t], rew0, o.next_obs[t], 0.0, self.table.row(o.task.object_id), True)
+        cs = MixedSampler([clone], self.table, self.layout, derive_seed(self.cfg.seed, "clone"))
+        high = torch.as_tensor(self.layout.action_high())
+        for i in range(self.cfg.bc_updates):
+            b = cs.sample(self.sac_cfg.batch_size)
+            # Demonstrated actions sit on the range's edges; aim a little inside, where tanh
+            # has gradient (a pin at 97.5% of travel presses the same surface).
+            b = b._replace(action=b.action.clamp(min=high * 0.025, max=high * 0.975))
+            loss = self.sac.clone_update(b)
+            if self.tb is not None and i % 20 == 0:
+                self.tb.add_scalar("loss/clone", loss, i)
+
+    # -- validation ------------------------------------------------------------------------
+    def validate(self, policy: str = "sac-mean") -> dict[str, Any]:
+        """One episode per validation object and yaw, with the deterministic actor (or a
+        scripted policy); returns ``{"S", "return", "n"}``."""
+        from curate.rl.rollout import Task
+
+        if not self.val_ids:
+            return {"S": 0.0, "return": 0.0, "n": 0}
+        k = 0
+        for oid in self.val_ids:
+            for yaw in self.cfg.val_yaws:
+                self.pool.submit(Task(episode=-100000 - k, stage="val", object_id=oid,
+                                      seed=derive_seed(self.cfg.seed, "val", oid, f"{yaw:g}"),
+                                      mode="gwl", policy=policy, version=self.progress.version, yaw=yaw))
+                k += 1
+        res = [self.pool.get().result for _ in range(k)]
+        return {"S": 100.0 * float(np.mean([r["success"] for r in res])),
+                "return": float(np.mean([r["return"] for r in res])), "n": k}
+
+    def validate_and_keep(self) -> None:
+        """Validate; keep the actor as policy.safetensors when it is the best so far."""
+        from curate.rl import checkpoint as ck
+
+        if not self.val_ids:
+            ck.save_policy(self)
+            return
+        v = self.validate()
+        p = self.progress
+        now = self.elapsed()
+        entry = {"steps": sum(p.stage_steps.values()), "episodes": p.episodes, "updates": p.updates,
+                 "elapsed_s": round(now, 1), "val_S": v["S"], "val_return": v["return"],
+                 "passive_val_S": p.passive_val, "train_S_recent": self.postfix()["S"]}
+        p.history.append(entry)
+        if self.tb is not None:
+            self.tb.add_scalar("val/success", v["S"], entry["steps"])
+            self.tb.add_scalar("val/return", v["return"], entry["steps"])
+        if p.passive_val is not None and v["S"] > p.passive_val and p.first_beat_passive_s is None:
+            p.first_beat_passive_s = now
+        if (v["S"], v["return"]) > (p.best_val, p.best_val_return):
+            p.best_val, p.best_val_return = v["S"], v["return"]
+            ck.save_policy(self)
+        elif not (self.out / "policy.safetensors").is_file():
+            ck.save_policy(self)
+        log.info("validation: %s", entry)
+
+    def elapsed(self) -> float:
+        return self.progress.elapsed_s + (time.monotonic() - self._t0)
+
+    def final_eval(self) -> dict[str, Any]:
+        from curate.eval import evaluate
+        from curate.metrics import to_text, write_table
+
+        table, _ = evaluate(self.manifest_path, "test", str(self.out), workers=max(1, self.cfg.workers),
+                            seed=self.cfg.seed, log_dir=None, progress=self.cfg.progress)
+        write_table(table, self.out / "eval-test.json")
+        print(to_text(table))
+        return table
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def choose_demonstrations(outs: list[Any]) -> dict[str, set[str]]:
+    """Per object, the scripted strategy to clone: among the strategies with the object's
+    highest success rate over the demo yaws, the one that is most reliable over all train
+    objects (then the best mean return). Preferring the globally reliable strategy keeps the
+    cloned behaviour consistent across objects, so it can generalise; objects no strategy
+    held get none."""
+    by: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    overall: dict[str, list[dict[str, Any]]] = {}
+    for o in outs:
+        by.setdefault(o.task.object_id, {}).setdefault(o.task.policy, []).append(o.result)
+        overall.setdefault(o.task.policy, []).append(o.result)
+    rank = {name: (np.mean([r["success"] for r in rs]), np.mean([r["return"] for r in rs]))
+            for name, rs in overall.items()}
+    chosen: dict[str, set[str]] = {}
+    for oid, strategies in by.items():
+        rate = {name: float(np.mean([r["success"] for r in rs])) for name, rs in strategies.items()}
+        best = max(rate.values())
+        if best <= 0:
+            continue
+        top = [name for name, r in rate.items() if r == best]
+        chosen[oid] = {max(top, key=lambda name: rank[name])}
+    return chosen
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def configure_train(p: argparse.ArgumentParser) -> None:
+    from curate.cliutil import add_dataclass_args
+    from curate.rl.sac import SACConfig
+
+    add_dataclass_args(p, TrainConfig)
+    g = p.add_argument_group("SAC (curate.rl.sac.SACConfig)")
+    add_dataclass_args(g, SACConfig)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from curate.cliutil import dataclass_from_args
+    from curate.metrics import to_text
+    from curate.rl.sac import SACConfig
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = dataclass_from_args(TrainConfig, args)
+    sac_cfg = dataclass_from_args(SACConfig, args)
+    trainer = Trainer(cfg, sac_cfg)
+    try:
+        report = trainer.run()
+    except KeyboardInterrupt:
+        print(f"curate train: interrupted; resume with --resume (checkpoint in {cfg.out})")
+        return 130
+    p = report["progress"]
+    print(f"trained {sum(p['stage_steps'].values())} steps, {p['episodes']} episodes, {p['updates']} updates "
+          f"in {p['elapsed_s']:.0f} s; best validation S {p['best_val']:.1f}% (passive {p['passive_val']})")
+    if "eval" in report:
+        print(to_text(report["eval"]))
+    print(f"wrote {cfg.out}")
+    return 0
+
+
+def clear_run(out: Path) -> None:
+    """Remove a run folder (tests)."""
+    shutil.rmtree(out, ignore_errors=True)

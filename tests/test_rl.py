@@ -1,0 +1,242 @@
+"""The RL trainer: networks, vector-critic targets, buffers, curriculum, checkpoints, resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from curate.rl.ablations import ABLATIONS, RewardWeights, step_rewards
+from curate.rl.buffers import MixedSampler, ObjectTable, ReplayBuffer, bytes_per_transition
+from curate.rl.networks import Actor, ObsLayout
+from curate.rl.sac import vector_targets
+
+REPO = Path(__file__).resolve().parent.parent
+torch.set_num_threads(1)
+
+
+def _tiny_cfg(manifest: Path, out: Path, **kw):
+    from curate.rl.train import TrainConfig
+
+    base = dict(manifest=str(manifest), out=str(out), steps=36, workers=0, warm_start="none",
+                val_split="", final_eval=False, progress=False, learning_starts=8, utd=4.0,
+                self_buffer=2000, pre_buffer=200, log_share=0.2, split="all", checkpoint_s=1e9)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(small_manifest: Path, tmp_path_factory: pytest.TempPathFactory):
+    """A few hundred SAC updates over the whole curriculum, in-process."""
+    from curate.rl.sac import SACConfig
+    from curate.rl.train import Trainer
+
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    tr = Trainer(_tiny_cfg(small_manifest, out), SACConfig(batch_size=16, hidden=64))
+    before = {k: v.clone() for k, v in tr.sac.state_dict().items()}
+    report = tr.run()
+    return tr, before, report, out
+
+
+def test_vector_targets_by_hand():
+    reward = torch.tensor([[1.0, -0.1], [0.0, -0.2]])
+    done = torch.tensor([0.0, 1.0])
+    q1 = torch.tensor([[2.0, -1.0], [5.0, 0.0]])   # sums 1.0, 5.0
+    q2 = torch.tensor([[0.5, 0.0], [9.0, -1.0]])   # sums 0.5, 8.0
+    logp = torch.tensor([-2.0, 3.0])
+    y = vector_targets(reward, done, q1, q2, logp, alpha=0.1, gamma=0.9)
+    # Sample 0: twin 2 has the smaller total; y_g = 1 + 0.9 (0.5 + 0.2), y_e = -0.1 + 0.9 * 0.
+    # Sample 1: terminal, so the targets are the rewards alone.
+    assert torch.allclose(y, torch.tensor([[1.63, -0.1], [0.0, -0.2]]))
+
+
+def test_buffer_fifo_capacity_and_proportions():
+    lay = ObsLayout()
+    buf = ReplayBuffer(5, lay)
+    k = lay.compact_size()
+    for i in range(8):
+        buf.add(np.full(k, i, np.float32), np.zeros(34), np.zeros(2), np.zeros(k), 0.0, 0)
+    assert len(buf) == 5 and buf.added == 8
+    assert sorted(buf.order.tolist()) == [3, 4, 5, 6, 7]          # the 3 oldest went first
+    assert sorted(buf.obs[:, 0].tolist()) == [3, 4, 5, 6, 7]
+    big, small = ReplayBuffer(50, lay), ReplayBuffer(5, lay)
+    for b, v in ((big, 1.0), (small, 2.0)):
+        for _ in range(b.capacity):
+            b.add(np.zeros(k), np.zeros(34), np.full(2, v), np.zeros(k), 0.0, 0)
+    table = ObjectTable()
+    table.add("x", np.zeros(512))
+    s = MixedSampler([big, small], table, lay, seed=0)
+    n = sum(int((s.sample(100).reward[:, 0] == 2.0).sum()) for _ in range(60))
+    assert abs(n / 6000 - 5 / 55) < 0.015                         # capacity-proportional
+    assert s.sample(8).obs.shape == (8, lay.size)
+    assert bytes_per_transition(lay) == 4 * (2 * 515 + 34 + 4) + 9
+
+
+def test_compact_observation_round_trip(small_manifest: Path):
+    from curate.sim.env import PinPressionEnv
+
+    env = PinPressionEnv(small_manifest, split="all")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    lay = ObsLayout()
+    c = lay.compact(obs)
+    back = lay.expand(torch.as_tensor(c)[None], torch.as_tensor(obs[lay.feature_slice])[None])
+    assert torch.equal(back[0], torch.as_tensor(obs))
+
+
+def test_reward_split_matches_env(small_manifest: Path):
+    from curate.baselines import get_policy
+    from curate.sim.env import PinPressionEnv
+
+    env = PinPressionEnv(small_manifest, split="all", mode="gwl")
+    pol = get_policy("scripted:all-2-air2")
+    obs, _ = env.reset(seed=1)
+    pol.reset(1)
+    done = False
+    while not done:
+        obs, r, done, _, info = env.step(pol.act(obs))
+        rg, re = step_rewards(info, done, RewardWeights())
+        assert rg == pytest.approx(info["r_grasp"]) and re == pytest.approx(info["r_effici"])
+        assert rg + re == pytest.approx(r)
+    assert info["mode"] == "GwL"
+    env.close()
+
+
+def test_tiny_run_changes_every_network(tiny_run):
+    tr, before, _report, _ = tiny_run
+    after = tr.sac.state_dict()
+    for prefix in ("actor.", "q1.", "q2.", "q1_target.", "q2_target.", "log_alpha"):
+        keys = [k for k in after if k.startswith(prefix) and after[k].dtype.is_floating_point
+                and not k.endswith(("mask", "scale"))]
+        assert keys, prefix
+        assert any(not torch.equal(before[k], after[k]) for k in keys), f"{prefix} did not change"
+        assert all(torch.isfinite(after[k]).all() for k in keys)
+    assert tr.progress.updates >= 100
+
+
+def test_curriculum_stages_in_order(tiny_run):
+    tr, _, _, out = tiny_run
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    stages = [r["stage"] for r in rows]
+    first = {s: stages.index(s) for s in ("1", "pre", "2")}
+    assert first["1"] < first["pre"] < first["2"]
+    assert stages == sorted(stages, key=lambda s: ("1", "pre", "2").index(s))
+    modes = {r["stage"]: set() for r in rows}
+    for r in rows:
+        modes[r["stage"]].add(r["mode"])
+    assert modes["1"] <= {"GtL"} and modes["pre"] <= {"GwL", "GtL"}
+    budgets = tr.budgets()
+    assert all(tr.progress.stage_steps[s] >= budgets[s] for s in budgets)
+    assert len(tr.pre_buf) == min(tr.pre_buf.capacity, tr.progress.stage_steps["pre"])
+    assert (out / "policy.safetensors").is_file() and (out / "curve.png").is_file()
+    assert list((out / "mcap").glob("*.mcap")), "a sampled share of episodes goes to MCAP"
+    assert list((out / "tb").iterdir()), "TensorBoard scalars"
+
+
+def test_checkpoint_round_trip_gives_identical_action(tiny_run, small_manifest: Path):
+    from curate.rl import load_policy
+    from curate.rl.policy import SACPolicy
+    from curate.sim.env import PinPressionEnv
+
+    tr, _, _, out = tiny_run
+    from curate.rl import checkpoint as ck
+
+    ck.save_policy(tr)
+    env = PinPressionEnv(small_manifest, split="all")
+    obs, _ = env.reset(seed=3)
+    env.close()
+    a1 = SACPolicy(tr.sac.actor).act(obs)
+    pol = load_policy(out)
+    assert np.array_equal(a1, pol.act(obs))
+    assert np.array_equal(pol.act(obs), pol.act(obs))      # deterministic: the mean action
+    with pytest.raises(Exception, match="not a policy folder"):
+        load_policy(out / "tb")
+
+
+def test_end_to_end_mode_trains_the_encoder(small_manifest: Path, tmp_path: Path):
+    from curate.rl.sac import SACConfig
+    from curate.rl.train import Trainer
+
+    tr = Trainer(_tiny_cfg(small_manifest, tmp_path / "e2e", steps=6, stage="1", utd=1.0, learning_starts=4,
+                           end_to_end=True, e2e_points=64, e2e_k=8, tensorboard=False, log_share=0.0),
+                 SACConfig(batch_size=4, hidden=32))
+    before = {k: v.clone() for k, v in tr.sac.encoder.state_dict().items()}
+    tr.run()
+    after = tr.sac.encoder.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before if after[k].dtype.is_floating_point)
+    from curate.rl import load_policy
+
+    pol = load_policy(tmp_path / "e2e")
+    assert pol.encoder is not None
+
+
+def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "curate.cli", "train", "--manifest", str(small_manifest), "--out", str(out),
+           "--steps", "60", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
+           "--no-progress", "--learning-starts", "8", "--batch-size", "8", "--hidden", "32",
+           "--checkpoint-s", "0", "--split", "all", "--no-tensorboard", "--log-share", "0"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    progress = out / "progress.json"
+    while time.time() < deadline:
+        if progress.is_file():
+            try:
+                steps = sum(json.loads(progress.read_text())["stage_steps"].values())
+            except (json.JSONDecodeError, KeyError):
+                steps = 0
+            if steps >= 12:
+                break
+        if proc.poll() is not None:
+            pytest.fail(f"training exited early: {proc.stderr.read().decode()[-2000:]}")
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = json.loads(progress.read_text())
+    assert (out / "checkpoint" / "LATEST").is_file()
+    # Without --resume the folder is refused, never overwritten.
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
+    assert r.returncode == 2 and "--resume" in r.stderr
+    r = subprocess.run(cmd + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    done = json.loads(progress.read_text())
+    assert done["episodes"] > killed_at["episodes"]
+    assert sum(done["stage_steps"].values()) >= 60
+    assert all(done["stage_done"].values())
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows][: killed_at["episodes"]] == list(range(killed_at["episodes"]))
+
+
+def test_ablations_are_the_paper_rows():
+    names = set(ABLATIONS)
+    for need in ("chi1_0", "chi1_1", "no_G", "no_Q1", "no_r_time", "no_r_len", "no_r_step", "no_o", "no_g",
+                 "no_f", "f_only", "no_world", "no_onehot", "no_pin_positions", "no_curriculum", "no_pre",
+                 "no_curriculum_no_pre", "reward_curriculum"):
+        assert need in names
+    lay = ObsLayout()
+    m = lay.input_mask(("f",))
+    assert m[: lay.o_size + lay.g_size].all() and not m[lay.o_size + lay.g_size:].any()
+    a = Actor(lay, 32, lay.input_mask(("f",)))
+    obs = torch.rand(2, lay.size)
+    obs2 = obs.clone()
+    obs2[:, lay.o_size + lay.g_size:] = torch.rand(2, lay.size - lay.o_size - lay.g_size)
+    assert torch.equal(a(obs)[0], a(obs2)[0])                # the pins are invisible without f
+
+
+def test_scripted_all1_is_passive(small_manifest: Path):
+    from curate.baselines import get_policy
+    from curate.sim.env import PinPressionEnv
+
+    env = PinPressionEnv(small_manifest, split="all")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    assert np.array_equal(get_policy("scripted:all-1").act(obs), get_policy("passive").act(obs))
