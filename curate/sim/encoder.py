@@ -18,14 +18,18 @@ Each histogram is scaled so its bins average 1 (a density over its bins), so eve
 the same weight whatever its bin count; values beyond a range fall in the last bin.
 
 Features are cached on disk, keyed by the encoder name and the sha256 of the point-cloud file,
-so each object is described once. A learned encoder (the trainer's DGCNN) plugs in through
-:func:`get_encoder` with a ``module:attribute`` spec naming an :class:`Encoder`.
+so each object is described once. A learned encoder plugs in through :func:`get_encoder`: an
+encoder folder (holding an ``encoder.json`` that names its loader, like the DGCNN folders that
+``curate train-encoder`` writes, docs/encoder.md; their name carries the weights' sha256, so the
+cache is keyed by both hashes), a ``.npz`` of precomputed features, or a ``module:attribute``
+spec naming an :class:`Encoder`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import importlib
+import json
 import os
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -146,24 +150,55 @@ class PrecomputedEncoder:
         raise CurateError(f"{self.path}: precomputed features are looked up by file hash, not computed")
 
 
+def _import_attr(spec: str, what: str) -> object:
+    mod, _, attr = spec.partition(":")
+    try:
+        return getattr(importlib.import_module(mod), attr)
+    except (ImportError, AttributeError) as e:
+        raise CurateError(f"{what} {spec!r}: cannot import ({e})") from e
+
+
+def _encoder_folder(folder: Path) -> Encoder:
+    hook = folder / "encoder.json"
+    try:
+        factory = json.loads(hook.read_text())["factory"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise CurateError(f"{hook}: unreadable encoder hook, expected {{\"factory\": \"module:attr\"}} ({e})") from e
+    if not isinstance(factory, str) or ":" not in factory:
+        raise CurateError(f"{hook}: factory must be a 'module:attr' string, not {factory!r}")
+    obj = _import_attr(factory, f"{hook}: factory")
+    if not callable(obj):
+        raise CurateError(f"{hook}: factory {factory!r} is not callable")
+    enc = obj(folder)
+    if not isinstance(enc, Encoder):
+        raise CurateError(f"{hook}: factory {factory!r} did not return an Encoder (needs name, dim, encode)")
+    return enc
+
+
 def get_encoder(spec: str) -> Encoder:
-    """``"geometric"``, a path to a ``.npz`` of precomputed features, or ``"module:attr"``
-    naming an Encoder instance, class or factory (called with no arguments)."""
+    """``"geometric"``; an encoder folder whose ``encoder.json`` names a ``"factory"``
+    (``"module:attr"``, called with the folder's path; ``curate train-encoder`` writes these);
+    a path to a ``.npz`` of precomputed features; or ``"module:attr"`` naming an Encoder
+    instance, class or factory (called with no arguments)."""
     if spec == "geometric":
         return GeometricEncoder()
+    folder = Path(spec).expanduser()
+    if folder.is_dir():
+        if not (folder / "encoder.json").is_file():
+            raise CurateError(f"encoder folder {folder} has no encoder.json")
+        return _encoder_folder(folder)
     if spec.endswith(".npz"):
         return PrecomputedEncoder(Path(spec))
     if ":" in spec:
-        mod, _, attr = spec.partition(":")
-        try:
-            obj = getattr(importlib.import_module(mod), attr)
-        except (ImportError, AttributeError) as e:
-            raise CurateError(f"encoder {spec!r}: cannot import ({e})") from e
+        obj = _import_attr(spec, "encoder")
         enc = obj() if callable(obj) and not isinstance(obj, Encoder) else obj
         if not isinstance(enc, Encoder):
             raise CurateError(f"encoder {spec!r} is not an Encoder (needs name, dim, encode)")
         return enc
-    raise CurateError(f"unknown encoder {spec!r}: use 'geometric', a .npz file or 'module:attr'")
+    raise CurateError(
+        f"unknown encoder {spec!r}: use 'geometric', an encoder folder (with encoder.json), "
+        "a .npz file or 'module:attr'"
+    )
 
 
 def _cache_root() -> Path:
