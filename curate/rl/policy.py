@@ -32,12 +32,15 @@ class SACPolicy:
     gripper = "pin"
 
     def __init__(self, actor: Actor, name: str = "sac", deterministic: bool = True,
-                 encoder: torch.nn.Module | None = None, env_overrides: dict[str, Any] | None = None):
+                 encoder: torch.nn.Module | None = None, env_overrides: dict[str, Any] | None = None,
+                 encoder_points: int = 512):
         self.actor = actor.eval()
         self.layout: ObsLayout = actor.layout
         self.name = name
         self.deterministic = deterministic
         self.encoder = encoder.eval() if encoder is not None else None
+        self.encoder_points = encoder_points
+        """Points the end-to-end encoder sees (curate.rl.encoders.prepare_points)."""
         self.env_overrides = dict(env_overrides or {})
         """EnvConfig fields the policy was trained with that are not physics (the encoder)."""
         self._gen = torch.Generator().manual_seed(0)
@@ -50,7 +53,10 @@ class SACPolicy:
     def begin_episode(self, info: dict[str, Any]) -> None:
         """End-to-end policies encode the episode's point cloud once, here."""
         if self.encoder is not None and info.get("pointcloud") is not None:
-            pts = torch.as_tensor(np.asarray(info["pointcloud"], np.float32))[None]
+            from curate.rl.encoders import prepare_points
+
+            x = prepare_points(info["pointcloud"], info["normals"], self.encoder_points, use_normals=False)
+            pts = torch.as_tensor(x)[None]
             with torch.no_grad():
                 self._feature = self.encoder(pts)[0]
 
@@ -100,11 +106,14 @@ def load_policy(path: str | Path, deterministic: bool = True) -> SACPolicy:
     except RuntimeError as e:
         raise CurateError(f"{w_path}: weights do not match config.json ({e})") from e
     encoder = None
+    points = 512
     enc_state = {k[len("encoder."):]: v for k, v in state.items() if k.startswith("encoder.")}
     if enc_state:
         from curate.rl.encoders import DGCNN
 
         encoder = DGCNN(**cfg["end_to_end"]["encoder"])
         encoder.load_state_dict(enc_state)
+        points = int(cfg["end_to_end"]["points"])
     overrides = {"encoder": cfg["env"]["encoder"]} if cfg.get("env", {}).get("encoder") else {}
-    return SACPolicy(actor, name=p.name, deterministic=deterministic, encoder=encoder, env_overrides=overrides)
+    return SACPolicy(actor, name=p.name, deterministic=deterministic, encoder=encoder, env_overrides=overrides,
+                     encoder_points=points)

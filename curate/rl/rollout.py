@@ -42,6 +42,8 @@ class WorkerSpec:
     """MCAP folder for the sampled training episodes ('' = none)."""
     encoder: dict[str, Any] | None = None
     """DGCNN arguments in the end-to-end mode (the weights file then holds ``encoder.*``)."""
+    encoder_points: int = 512
+    """Points the end-to-end encoder sees."""
 
 
 @dataclass
@@ -127,7 +129,8 @@ class Runner:
         self.env.config = dataclasses.replace(self.env.config, mode=task.mode)
         if task.policy in ("sac", "sac-mean"):
             self._load(task.version)
-            policy: Any = SACPolicy(self.actor, deterministic=task.policy == "sac-mean", encoder=self.encoder)
+            policy: Any = SACPolicy(self.actor, deterministic=task.policy == "sac-mean", encoder=self.encoder,
+                                    encoder_points=self.spec.encoder_points)
         else:
             policy = ScriptedPolicy(task.policy.split(":", 1)[1])
         obs_l, next_l, act_l, infos = [], [], [], []

@@ -47,7 +47,7 @@ class SACConfig:
     hidden: int = 256
     """Width of the actor and critic heads (the paper's lineage uses 512; 256 halves the
     update cost on a CPU, docs/training.md)."""
-    batch_size: int = 128
+    batch_size: int = 64
     """Transitions per update."""
     alpha_init: float = 0.05
     """Initial entropy weight (tuned automatically afterwards)."""
@@ -55,7 +55,7 @@ class SACConfig:
     """Entropy target; None is -A (the action size)."""
     reward_scale: float = 1e-3
     """Rewards are multiplied by this before learning (the env's are in the thousands)."""
-    bc_weight: float = 0.0
+    bc_weight: float = 1.0
     """Weight of the behaviour-cloning term on demonstration transitions (0: pure SAC)."""
     grad_clip: float = 10.0
     """Gradient-norm clip of every network."""
@@ -180,13 +180,17 @@ class SAC(nn.Module):
         return out
 
     def clone_update(self, batch: Batch) -> float:
-        """One behaviour-cloning step of the actor's mean on ``batch`` (the scripted warm start,
-        before any SAC update); returns the loss."""
+        """One behaviour-cloning step of the actor on ``batch`` (the scripted warm start, before
+        any SAC update): the negative log-likelihood of the demonstrated actions under the
+        Gaussian before the tanh, so the spread shrinks around the demonstrations as the mean
+        moves to them. The actions must lie strictly inside the range. Returns the loss."""
         obs, _ = self._with_features(batch)
-        _, _, mean_u = self.actor.sample(obs.detach())
-        loss = (mean_u - self.layout.to_unit(batch.action)).pow(2).sum(1).mean()
+        mu, log_std = self.actor(obs.detach())
+        pre = torch.atanh(self.layout.to_unit(batch.action))
+        loss = (0.5 * ((pre - mu) / log_std.exp()).pow(2) + log_std).sum(1).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), self.config.grad_clip)
         self.actor_opt.step()
         return float(loss.detach())
 

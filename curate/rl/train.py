@@ -84,7 +84,7 @@ class TrainConfig:
     val_split: str = "unseen"
     """Validation objects: a split name, or a prefix (``unseen`` takes every ``unseen:*``);
     never trained on. '' disables validation."""
-    val_every: int = 1500
+    val_every: int = 1000
     """Env transitions between validations (and best-policy saves)."""
     val_yaws: list[float] = field(default_factory=lambda: [0.0, 30.0])
     """Yaws (degrees) of the validation episodes, one episode per object and yaw."""
@@ -94,15 +94,18 @@ class TrainConfig:
     """``scripted``: demonstrations of curate.rl.scripted fill the buffer first; ``none``."""
     demo_yaws: list[float] = field(default_factory=lambda: [0.0, 40.0])
     """Yaws of the scripted demonstrations (one episode per object, strategy and yaw)."""
-    bc_updates: int = 600
+    bc_updates: int = 1500
     """Behaviour-cloning steps of the actor on the chosen demonstrations before SAC."""
+    clone: str = "global"
+    """Demonstrations to clone: ``global`` (the most reliable strategy on every train object)
+    or ``per-object`` (each object's own best; blends strategies)."""
     critic_warmup_updates: int = 600
     """Critic-only SAC updates on the demonstration buffer before the first rollout."""
     self_buffer: int = 50000
     """Capacity of the self-exploration FIFO buffer."""
     pre_buffer: int = 5000
     """Capacity of the fixed pre-collected buffer."""
-    utd: float = 1.0
+    utd: float = 0.5
     """SAC updates per collected transition."""
     learning_starts: int = 256
     """Transitions in the buffers before updates begin."""
@@ -215,20 +218,21 @@ class Trainer:
         import torch
 
         from curate.manifest import resolve_path
-        from curate.rl.encoders import DGCNN
+        from curate.rl.encoders import DGCNN, prepare_points
         from curate.sim.encoder import load_pointcloud
 
         entries = self._entries()
         clouds = []
         for oid in self.table.ids:
-            pts, _ = load_pointcloud(resolve_path(self.manifest_path, entries[oid]["pointcloud"]))
-            rng = np.random.default_rng(derive_seed(self.cfg.seed, "e2e-points", oid))
-            keep = rng.choice(len(pts), self.cfg.e2e_points, replace=len(pts) < self.cfg.e2e_points)
-            clouds.append(pts[np.sort(keep)])
+            pts, nrm = load_pointcloud(resolve_path(self.manifest_path, entries[oid]["pointcloud"]))
+            # The same fixed view of each cloud the policy computes at reset (seeded by the cloud).
+            clouds.append(prepare_points(pts, nrm, self.cfg.e2e_points, use_normals=False))
         return DGCNN(**self.e2e_args()), torch.as_tensor(np.stack(clouds))
 
     def e2e_args(self) -> dict[str, Any]:
-        return {"k": self.cfg.e2e_k}
+        # Group norm: batch statistics of a replay batch (a few objects, repeated) are not
+        # the statistics of one cloud at acting time.
+        return {"k": self.cfg.e2e_k, "norm": "group"}
 
     # -- config record ---------------------------------------------------------------------
     def config_record(self) -> dict[str, Any]:
@@ -299,7 +303,7 @@ class Trainer:
         spec = WorkerSpec(str(self.manifest_path), "all", env_dict, dataclasses.asdict(self.layout),
                           self.sac_cfg.hidden, self.ablation.drop, str(weights),
                           str(self.out / "mcap") if self.cfg.log_share > 0 else "",
-                          self.e2e_args() if self.cfg.end_to_end else None)
+                          self.e2e_args() if self.cfg.end_to_end else None, self.cfg.e2e_points)
         self.pool = RolloutPool(spec, self.cfg.workers, self.worker_seeds())
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
@@ -389,12 +393,15 @@ class Trainer:
         w = GRASP_ONLY if (self.ablation.reward_curriculum and stage == "1") else self.ablation.reward
         return np.array([step_rewards(i, i["done"], w) for i in out.infos], dtype=np.float32)
 
-    def add_episode(self, out: Any, stage: str, fill: Any, demo: bool = False) -> int:
-        """Store an episode's transitions; log its result. Returns its length."""
+    def add_episode(self, out: Any, stage: str, fill: Any, demo: bool = False, clone: bool = False) -> int:
+        """Store an episode's transitions; log its result. Returns its length.
+
+        ``demo``: a scripted warm-start episode (not counted as training experience);
+        ``clone``: its actions are behaviour-cloning targets (the buffer's demo flag)."""
         row = self.table.row(out.task.object_id)
         rew = self.rewards(out, stage)
         for t in range(len(out.action)):
-            fill.add(out.obs[t], out.action[t], rew[t], out.next_obs[t], float(out.infos[t]["done"]), row, demo)
+            fill.add(out.obs[t], out.action[t], rew[t], out.next_obs[t], float(out.infos[t]["done"]), row, clone)
         p = self.progress
         n = len(out.action)
         if not demo:
@@ -413,8 +420,6 @@ class Trainer:
         return n
 
     def learn(self, new_transitions: int) -> None:
-        from curate.rl.rollout import publish_weights
-
         if len(self.self_buf) + len(self.pre_buf) < self.cfg.learning_starts:
             return
         p = self.progress
@@ -423,11 +428,17 @@ class Trainer:
         for _ in range(n):
             stats = self.sac.update(self.sampler.sample(self.sac_cfg.batch_size))
             p.updates += 1
-        p.version += 1
-        publish_weights(self.out / "rollout.safetensors", p.version, self.sac.actor, self.sac.encoder)
+        self.publish()
         if self.tb is not None:
             for k, v in stats.items():
                 self.tb.add_scalar(k, v, p.updates)
+
+    def publish(self) -> None:
+        """A new weights version for the rollout workers."""
+        from curate.rl.rollout import publish_weights
+
+        self.progress.version += 1
+        publish_weights(self.out / "rollout.safetensors", self.progress.version, self.sac.actor, self.sac.encoder)
 
     def postfix(self) -> dict[str, str]:
         r = list(self.recent)
@@ -443,9 +454,10 @@ class Trainer:
         strategy of each object, critic-only updates, then a first validation
         (docs/training.md)."""
         outs = self.demonstrations()
+        chosen = choose_demonstrations(outs, self.cfg.clone)
         for o in outs:
-            self.add_episode(o, "1", self.self_buf, demo=True)
-        chosen = choose_demonstrations(outs)
+            self.add_episode(o, "1", self.self_buf, demo=True,
+                             clone=o.task.policy in chosen.get(o.task.object_id, ()))
         summary = {oid: sorted(v) for oid, v in chosen.items()}
         with open(self.out / "warm_start.json", "w") as fh:
             json.dump({"episodes": len(outs), "success": float(np.mean([o.result["success"] for o in outs])),
@@ -456,6 +468,7 @@ class Trainer:
             self.sac.update(self.sampler.sample(self.sac_cfg.batch_size), update_actor=False)
             self.progress.updates += 1
         self.progress.warm_started = True
+        self.publish()
         self.validate_and_keep()
 
     def demonstrations(self) -> list[Any]:
@@ -575,27 +588,36 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def choose_demonstrations(outs: list[Any]) -> dict[str, set[str]]:
-    """Per object, the scripted strategy to clone: among the strategies with the object's
-    highest success rate over the demo yaws, the one that is most reliable over all train
-    objects (then the best mean return). Preferring the globally reliable strategy keeps the
-    cloned behaviour consistent across objects, so it can generalise; objects no strategy
-    held get none."""
+def choose_demonstrations(outs: list[Any], how: str = "global") -> dict[str, set[str]]:
+    """Which demonstrations the actor clones, per object.
+
+    ``global``: the one strategy most reliable over all train objects (success rate, then mean
+    return), on every object where it held. ``per-object``: each object's own most reliable
+    strategy. Cloning several strategies blends them (a pin half way between "extend" and
+    "retract" reaches nothing; a chi half way between "lift" and "wait" is a coin toss), so
+    ``global`` is the default; objects the chosen strategy did not hold get no demonstration.
+    """
     by: dict[str, dict[str, list[dict[str, Any]]]] = {}
     overall: dict[str, list[dict[str, Any]]] = {}
     for o in outs:
         by.setdefault(o.task.object_id, {}).setdefault(o.task.policy, []).append(o.result)
         overall.setdefault(o.task.policy, []).append(o.result)
-    rank = {name: (np.mean([r["success"] for r in rs]), np.mean([r["return"] for r in rs]))
+    rank = {name: (float(np.mean([r["success"] for r in rs])), float(np.mean([r["return"] for r in rs])))
             for name, rs in overall.items()}
+    if how not in ("global", "per-object"):
+        raise CurateError(f"clone must be 'global' or 'per-object', not {how!r}")
+    best_global = max(rank, key=lambda n: rank[n]) if rank else None
     chosen: dict[str, set[str]] = {}
     for oid, strategies in by.items():
         rate = {name: float(np.mean([r["success"] for r in rs])) for name, rs in strategies.items()}
-        best = max(rate.values())
-        if best <= 0:
+        if how == "global":
+            if best_global in rate and rate[best_global] > 0:
+                chosen[oid] = {best_global}
             continue
-        top = [name for name, r in rate.items() if r == best]
-        chosen[oid] = {max(top, key=lambda name: rank[name])}
+        best = max(rate.values())
+        if best > 0:
+            top = [name for name, r in rate.items() if r == best]
+            chosen[oid] = {max(top, key=lambda name: rank[name])}
     return chosen
 
 

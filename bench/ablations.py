@@ -1,0 +1,88 @@
+"""Ablation rows at the shipped policy's budget: train each, evaluate it beside passive on the
+same episodes, and write one summary table.
+
+    .venv/bin/python bench/ablations.py --manifest manifests/paper_shared.manifest.json \
+        --reference policies/pin4x4-sac [--ablations chi1_0 no_f no_curriculum] \
+        [--steps 3000] [--episodes-per-object 4] [--yaw-range-deg 45]
+
+Each ablation trains into ``policies/ablations/<name>/`` with ``curate train --ablation NAME``
+and the reference run's settings (budget, seed, validation), resuming a run folder that is
+already there. The evaluation uses ``curate.rl.report`` with the same splits, episodes and
+yaws as the reference's eval.json. The summary goes to ``policies/ablations/README.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def train(name: str, manifest: str, steps: int, val_every: int, workers: int, seed: int) -> Path:
+    out = ROOT / "policies" / "ablations" / name
+    cmd = [sys.executable, "-m", "curate.cli", "train", "--manifest", manifest, "--out", str(out),
+           "--steps", str(steps), "--val-every", str(val_every), "--workers", str(workers), "--seed", str(seed),
+           "--ablation", name, "--no-final-eval", "--no-progress"]
+    if (out / "progress.json").is_file():
+        if all(json.loads((out / "progress.json").read_text())["stage_done"].get(s, True) for s in ("2",)):
+            return out
+        cmd.append("--resume")
+    subprocess.run(cmd, cwd=ROOT, check=True)
+    return out
+
+
+def summary(rows: list[tuple[str, dict]], reference: str) -> str:
+    splits = list(rows[0][1]["splits"])
+    head = "| run | " + " | ".join(f"{s} S (%) | vs passive (W/L, p)" for s in splits) + " |"
+    lines = ["# Ablations at the shipped policy's budget", "",
+             f"Same manifest, budget, seed, episodes and yaws as `{reference}` (whose row is the full method). "
+             "Each row is paired with passive on the same episodes.", "", head,
+             "|---|" + "---|---|" * len(splits)]
+    for name, doc in rows:
+        cells = []
+        for s in splits:
+            r = doc["splits"][s]["rows"]
+            pol = next(k for k in r if k not in ("passive", "wsg50", "random"))
+            c = doc["splits"][s]["paired_vs"]["passive"]
+            cells.append(f"{r[pol]['S']:.1f} [{r[pol]['S_ci'][0]:.0f}, {r[pol]['S_ci'][1]:.0f}] | "
+                         f"{c['wins']}/{c['losses']}, {c['p_mcnemar']:.2g}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    passive = rows[0][1]["splits"]
+    lines += ["", "passive on the same episodes: " + ", ".join(
+        f"{s} {passive[s]['rows']['passive']['S']:.1f}%" for s in splits), ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    from curate.rl.report import policy_report
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--manifest", required=True)
+    ap.add_argument("--reference", required=True, help="the shipped policy folder (its eval.json sets the episodes)")
+    ap.add_argument("--ablations", nargs="+", default=["chi1_0", "no_f", "no_curriculum"])
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    ref = ROOT / a.reference
+    cfg = json.loads((ref / "config.json").read_text())["train"]
+    ev = json.loads((ref / "eval.json").read_text())
+    rows = [("full method (" + ref.name + ")", ev)]
+    for name in a.ablations:
+        out = train(name, a.manifest, cfg["steps"], cfg["val_every"], a.workers, cfg["seed"])
+        doc = policy_report(out, a.manifest, splits=list(ev["splits"]), baselines=["passive"],
+                            episodes_per_object=ev["episodes_per_object"], yaw_range_deg=ev["yaw_range_deg"],
+                            workers=a.workers, seed=ev["seed"], log_policy=False, progress=False)
+        rows.append((name, doc))
+        text = summary(rows, a.reference)
+        (ROOT / "policies" / "ablations" / "README.md").write_text(text)
+        print(text, flush=True)
+
+
+if __name__ == "__main__":
+    main()
