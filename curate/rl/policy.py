@@ -42,7 +42,8 @@ class SACPolicy:
         self.encoder_points = encoder_points
         """Points the end-to-end encoder sees (curate.rl.encoders.prepare_points)."""
         self.env_overrides = dict(env_overrides or {})
-        """EnvConfig fields the policy was trained with that are not physics (the encoder)."""
+        """EnvConfig fields the policy runs with that are not physics: the encoder, and the
+        mode of a chi1 ablation."""
         self._gen = torch.Generator().manual_seed(0)
         self._feature: torch.Tensor | None = None
 
@@ -114,6 +115,12 @@ def load_policy(path: str | Path, deterministic: bool = True) -> SACPolicy:
         encoder = DGCNN(**cfg["end_to_end"]["encoder"])
         encoder.load_state_dict(enc_state)
         points = int(cfg["end_to_end"]["points"])
-    overrides = {"encoder": cfg["env"]["encoder"]} if cfg.get("env", {}).get("encoder") else {}
+    # Not physics: the object encoder it was trained with, and the env mode an ablation row
+    # restricts the policy to (chi1 = 0 or 1).
+    overrides: dict[str, Any] = {}
+    if cfg.get("env", {}).get("encoder"):
+        overrides["encoder"] = cfg["env"]["encoder"]
+    if (cfg.get("ablation") or {}).get("mode"):
+        overrides["mode"] = cfg["ablation"]["mode"]
     return SACPolicy(actor, name=p.name, deterministic=deterministic, encoder=encoder, env_overrides=overrides,
                      encoder_points=points)

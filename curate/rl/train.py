@@ -538,7 +538,8 @@ class Trainer:
             for yaw in self.cfg.val_yaws:
                 self.pool.submit(Task(episode=-100000 - k, stage="val", object_id=oid,
                                       seed=derive_seed(self.cfg.seed, "val", oid, f"{yaw:g}"),
-                                      mode="gwl", policy=policy, version=self.progress.version, yaw=yaw))
+                                      mode=self.ablation.mode or "gwl", policy=policy,
+                                      version=self.progress.version, yaw=yaw))
                 k += 1
         res = [self.pool.get().result for _ in range(k)]
         return {"S": 100.0 * float(np.mean([r["success"] for r in res])),
