@@ -1,0 +1,62 @@
+"""The committed policy: it loads without pickle, acts deterministically, runs through
+``curate eval`` and holds at least what passive holds on a small built manifest."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED = REPO / "policies" / "pin4x4-sac"
+
+
+def test_shipped_folder_is_complete():
+    for name in ("policy.safetensors", "config.json", "curve.png", "eval.json", "eval.md", "README.md",
+                 "grasps.gif", "resume.safetensors", "progress.json"):
+        assert (SHIPPED / name).is_file(), name
+    cfg = json.loads((SHIPPED / "config.json").read_text())
+    # Trained on the train split only: no test or challenge object among its training objects.
+    assert cfg["train"]["split"] == "train"
+    ev = json.loads((SHIPPED / "eval.json").read_text())
+    assert set(ev["splits"]) == {"test", "tag:chal-h", "tag:chal-t"}
+    for block in ev["splits"].values():
+        assert {"pin4x4-sac", "passive", "wsg50", "random"} <= set(block["rows"])
+        assert len({r["n"] for r in block["rows"].values()}) == 1      # same episodes in every row
+
+
+def test_shipped_policy_acts_and_holds_what_passive_holds(small_manifest: Path):
+    from curate.baselines import get_policy
+    from curate.eval import evaluate
+    from curate.rl import load_policy
+    from curate.sim.env import PinPressionEnv
+
+    pol = load_policy(SHIPPED)
+    env = PinPressionEnv(small_manifest, split="all")
+    obs, info = env.reset(seed=0)
+    env.close()
+    pol.reset(0)
+    pol.begin_episode(info)
+    a = pol.act(obs)
+    assert a.shape == (34,) and a.dtype == np.float32 and np.isfinite(a).all()
+    assert np.array_equal(a, pol.act(obs))
+    assert get_policy(str(SHIPPED)).name == "pin4x4-sac"
+    ours, _ = evaluate(small_manifest, "all", str(SHIPPED), workers=1, progress=False)
+    passive, _ = evaluate(small_manifest, "all", "passive", workers=1, progress=False)
+    assert ours["overall"]["n"] == passive["overall"]["n"] >= 5
+    assert ours["overall"]["S"] >= passive["overall"]["S"]
+    assert ours["overall"]["S"] > 0
+
+
+def test_a_file_is_not_a_policy(tmp_path: Path):
+    from curate.baselines import get_policy
+    from curate.errors import CurateError
+
+    f = tmp_path / "weights.safetensors"
+    f.write_bytes(b"x")
+    with pytest.raises(CurateError, match="is a folder"):
+        get_policy(str(f))
+    with pytest.raises(CurateError, match="not a policy folder"):
+        get_policy(str(tmp_path))
