@@ -73,7 +73,15 @@ def main() -> None:
     cfg = json.loads((ref / "config.json").read_text())["train"]
     ev = json.loads((ref / "eval.json").read_text())
     rows = [("full method (" + ref.name + ")", ev)]
-    for name in a.ablations:
+    folder = ROOT / "policies" / "ablations"
+    # Rows evaluated by an earlier invocation on the same episodes stay in the table.
+    done = {p.parent.name: json.loads(p.read_text()) for p in sorted(folder.glob("*/eval.json"))}
+    names = [n for n in done if n not in a.ablations] + list(a.ablations)
+    for name in names:
+        same = name in done and all(done[name].get(k) == ev.get(k) for k in ("episodes_per_object", "yaw_range_deg", "seed"))
+        if same and name not in a.ablations:
+            rows.append((name, done[name]))
+            continue
         out = train(name, a.manifest, cfg["steps"], cfg["val_every"], a.workers, cfg["seed"])
         doc = policy_report(out, a.manifest, splits=list(ev["splits"]), baselines=["passive"],
                             episodes_per_object=ev["episodes_per_object"], yaw_range_deg=ev["yaw_range_deg"],

@@ -47,6 +47,8 @@ class Ablation:
     """Run the air-only ``pre`` stage that fills the pre-collected buffer."""
     reward_curriculum: bool = False
     """Stage 1 learns from the grasp terms alone (G and Q1); later stages get the full reward."""
+    warm_start: bool = True
+    """Allow the scripted warm start (the trainer's deviation from the paper)."""
 
 
 ABLATIONS: dict[str, Ablation] = {a.name: a for a in (
@@ -69,6 +71,8 @@ ABLATIONS: dict[str, Ablation] = {a.name: a for a in (
     Ablation("no_pre", "without the pre-collected air buffer", pre=False),
     Ablation("no_curriculum_no_pre", "without stage 1 and without pre", curriculum=False, pre=False),
     Ablation("reward_curriculum", "stage 1 on the grasp terms alone, then the full reward", reward_curriculum=True),
+    Ablation("paper_recipe", "the paper's recipe as written: no scripted warm start, no behaviour cloning",
+             warm_start=False),
 )}
 
 

@@ -338,7 +338,9 @@ class Trainer:
         from curate.rl import checkpoint as ck
 
         p = self.progress
-        if stage == "1" and self.cfg.warm_start == "scripted" and not p.warm_started:
+        # The warm start precedes whichever stage comes first (stage 1, or pre / 2 when an
+        # ablation leaves stage 1 out), so curriculum ablations keep it.
+        if self.cfg.warm_start == "scripted" and self.ablation.warm_start and not p.warm_started:
             self.warm_start()
         if stage == "pre" and p.stage_steps["pre"] == 0:
             ck.save_snapshot(self, "stage1")
