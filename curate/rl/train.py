@@ -106,7 +106,9 @@ class TrainConfig:
     pre_buffer: int = 5000
     """Capacity of the fixed pre-collected buffer."""
     utd: float = 0.5
-    """SAC updates per collected transition."""
+    """SAC updates per collected transition, applied per episode: after each training episode
+    of T transitions the learner makes max(1, round(utd * T)) updates (so at least one per
+    episode; with 1-2-step episodes 0.5 gives about one)."""
     learning_starts: int = 256
     """Transitions in the buffers before updates begin."""
     log_share: float = 0.02
