@@ -240,3 +240,36 @@ def test_scripted_all1_is_passive(small_manifest: Path):
     obs, _ = env.reset(seed=0)
     env.close()
     assert np.array_equal(get_policy("scripted:all-1").act(obs), get_policy("passive").act(obs))
+
+
+def test_resume_from_committed_files_alone(tiny_run, tmp_path: Path):
+    """Another machine has only the committed files: it goes on with empty buffers."""
+    import shutil
+
+    from curate.rl.sac import SACConfig
+    from curate.rl.train import Trainer
+
+    tr, _, _, out = tiny_run
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    for name in ("config.json", "progress.json", "resume.safetensors", "policy.safetensors"):
+        shutil.copy(out / name, moved / name)
+    before = json.loads((moved / "progress.json").read_text())
+    cfg = _tiny_cfg(Path(tr.cfg.manifest), moved, stage="2", steps=before["stage_steps"]["2"] + 6, resume=True,
+                    tensorboard=False, log_share=0.0)
+    probe = Trainer(cfg, SACConfig(batch_size=16, hidden=64))
+    from safetensors.torch import load_file
+
+    from curate.rl import checkpoint as ck
+
+    assert ck.load(probe) == "committed"
+    committed = load_file(str(moved / "resume.safetensors"))
+    for k, v in probe.sac.q1.state_dict().items():
+        assert torch.equal(v, committed[f"q1.{k}"])
+        assert torch.equal(probe.sac.q1_target.state_dict()[k], v)   # targets rebuilt from the critics
+    tr2 = Trainer(cfg, SACConfig(batch_size=16, hidden=64))
+    tr2.run()
+    after = json.loads((moved / "progress.json").read_text())
+    assert after["stage_steps"]["2"] >= before["stage_steps"]["2"] + 6
+    assert after["episodes"] > before["episodes"]
+    assert len(tr2.pre_buf) == 0                           # the buffers were not committed

@@ -313,7 +313,8 @@ class Trainer:
                 self.progress.passive_val = self.validate(policy="scripted:all-1")["S"]
             budgets = self.budgets()
             for stage in self.stages():
-                if self.progress.stage_done[stage]:
+                # A finished stage reopens when a resume asks for more steps than it ran.
+                if self.progress.stage_done[stage] and self.progress.stage_steps[stage] >= budgets[stage]:
                     continue
                 self.run_stage(stage, budgets[stage])
             self.validate_and_keep()
