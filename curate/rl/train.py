@@ -29,7 +29,6 @@ import dataclasses
 import json
 import logging
 import os
-import shutil
 import signal
 import time
 from collections import deque
@@ -661,8 +660,3 @@ def run_train(args: argparse.Namespace) -> int:
         print(to_text(report["eval"]))
     print(f"wrote {cfg.out}")
     return 0
-
-
-def clear_run(out: Path) -> None:
-    """Remove a run folder (tests)."""
-    shutil.rmtree(out, ignore_errors=True)
