@@ -226,9 +226,10 @@ def plot_curve(tr: Any) -> None:
         starts = {}
         for i, r in enumerate(rows):
             starts.setdefault(r["stage"], i)
-        for st, i in starts.items():
+        for j, (st, i) in enumerate(starts.items()):
             ax.axvline(i, color="grey", lw=0.5)
-            ax.text(i, 101, f"stage {st}", fontsize=7)
+            # Stepped down, so labels of short stages do not print over each other.
+            ax.text(i, 100 - 6 * j, f" stage {st}", fontsize=7, va="top")
     h = tr.progress.history
     if h:
         ax.plot([x["episodes"] for x in h], [x["val_S"] for x in h], "o-", ms=3, label="validation S")
