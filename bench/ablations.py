@@ -7,7 +7,7 @@ same episodes, and write one summary table.
 
 Each ablation trains into ``policies/ablations/<name>/`` with ``curate train --ablation NAME``
 and the reference run's settings (budget, seed, validation), resuming a run folder that is
-already there. The evaluation uses ``curate.rl.report`` with the same splits, episodes and
+already there; a row whose eval.json matches the reference's episodes is reused as it is. The evaluation uses ``curate.rl.report`` with the same splits, episodes and
 yaws as the reference's eval.json. The summary goes to ``policies/ablations/README.md``.
 """
 
@@ -38,23 +38,35 @@ def train(name: str, manifest: str, steps: int, val_every: int, workers: int, se
     return out
 
 
-def summary(rows: list[tuple[str, dict]], reference: str) -> str:
-    splits = list(rows[0][1]["splits"])
-    head = "| run | " + " | ".join(f"{s} S (%) | vs passive (W/L, p)" for s in splits) + " |"
+def _vs(a: Path, b: Path) -> str:
+    from curate.compare import compare_tables
+
+    c = compare_tables(a, b)["overall"]
+    return f"{c['wins']}/{c['losses']}, {c['p_mcnemar']:.2g}"
+
+
+def summary(rows: list[tuple[str, Path, dict]], reference: Path) -> str:
+    """One line per run: S with its interval, and paired wins/losses with McNemar p against
+    passive and against the full method, per split."""
+    splits = list(rows[0][2]["splits"])
+    head = "| run | " + " | ".join(f"{s}: S (%) | vs passive | vs full method" for s in splits) + " |"
     lines = ["# Ablations at the shipped policy's budget", "",
-             f"Same manifest, budget, seed, episodes and yaws as `{reference}` (whose row is the full method). "
-             "Each row is paired with passive on the same episodes.", "", head,
-             "|---|" + "---|---|" * len(splits)]
-    for name, doc in rows:
+             f"Same manifest, budget, seed, episodes and yaws as `{reference.relative_to(ROOT)}` (the full "
+             "method). Each row is paired episode by episode with passive and with the full method: "
+             "wins/losses of the row, exact McNemar p.", "", head, "|---|" + "---|---|---|" * len(splits)]
+    for name, folder, doc in rows:
         cells = []
         for s in splits:
             r = doc["splits"][s]["rows"]
             pol = next(k for k in r if k not in ("passive", "wsg50", "random"))
-            c = doc["splits"][s]["paired_vs"]["passive"]
+            mine = folder / "eval" / f"{s.replace(':', '-')}-{pol}.json"
+            full = reference / "eval" / f"{s.replace(':', '-')}-{reference.name}.json"
+            passive = folder / "eval" / f"{s.replace(':', '-')}-passive.json"
+            vs_full = "–" if folder == reference else _vs(mine, full)
             cells.append(f"{r[pol]['S']:.1f} [{r[pol]['S_ci'][0]:.0f}, {r[pol]['S_ci'][1]:.0f}] | "
-                         f"{c['wins']}/{c['losses']}, {c['p_mcnemar']:.2g}")
+                         f"{_vs(mine, passive)} | {vs_full}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    passive = rows[0][1]["splits"]
+    passive = rows[0][2]["splits"]
     lines += ["", "passive on the same episodes: " + ", ".join(
         f"{s} {passive[s]['rows']['passive']['S']:.1f}%" for s in splits), ""]
     return "\n".join(lines)
@@ -72,24 +84,27 @@ def main() -> None:
     ref = ROOT / a.reference
     cfg = json.loads((ref / "config.json").read_text())["train"]
     ev = json.loads((ref / "eval.json").read_text())
-    rows = [("full method (" + ref.name + ")", ev)]
+    rows = [("full method (" + ref.name + ")", ref, ev)]
     folder = ROOT / "policies" / "ablations"
-    # Rows evaluated by an earlier invocation on the same episodes stay in the table.
+    # Rows evaluated by an earlier invocation on the same episodes are reused (delete a row's
+    # eval.json to evaluate it again).
     done = {p.parent.name: json.loads(p.read_text()) for p in sorted(folder.glob("*/eval.json"))}
     names = [n for n in done if n not in a.ablations] + list(a.ablations)
     for name in names:
         same = name in done and all(done[name].get(k) == ev.get(k) for k in ("episodes_per_object", "yaw_range_deg", "seed"))
-        if same and name not in a.ablations:
-            rows.append((name, done[name]))
+        if same:
+            rows.append((name, folder / name, done[name]))
             continue
         out = train(name, a.manifest, cfg["steps"], cfg["val_every"], a.workers, cfg["seed"])
         doc = policy_report(out, a.manifest, splits=list(ev["splits"]), baselines=["passive"],
                             episodes_per_object=ev["episodes_per_object"], yaw_range_deg=ev["yaw_range_deg"],
                             workers=a.workers, seed=ev["seed"], log_policy=False, progress=False)
-        rows.append((name, doc))
-        text = summary(rows, a.reference)
-        (ROOT / "policies" / "ablations" / "README.md").write_text(text)
-        print(text, flush=True)
+        rows.append((name, out, doc))
+        # Rewritten after every row, so a stopped run keeps what it has.
+        (folder / "README.md").write_text(summary(rows, ref))
+    text = summary(rows, ref)
+    (folder / "README.md").write_text(text)
+    print(text, flush=True)
 
 
 if __name__ == "__main__":
