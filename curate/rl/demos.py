@@ -31,8 +31,10 @@ def cache_key(trainer: Any, tasks: list[Any]) -> str:
     from curate.store import sha256_file
 
     env = dataclasses.asdict(trainer.env_config)
-    # The yaw range does not matter: every demo task fixes its yaw.
-    env.pop("yaw_range_deg", None)
+    # Not part of what an episode does: every demo task fixes its yaw, the scripted strategies
+    # never read the object feature, and the buffer stores observations without it.
+    for k in ("yaw_range_deg", "encoder", "feature_cache"):
+        env.pop(k, None)
     doc = {
         "manifest": sha256_file(trainer.manifest_path),
         "env": env,
