@@ -629,7 +629,7 @@ def choose_demonstrations(outs: list[Any], how: str = "global") -> dict[str, set
 # ------------------------------------------------------------------------------------------ CLI
 def configure_train(p: argparse.ArgumentParser) -> None:
     from curate.cliutil import add_dataclass_args
-    from curate.rl.sac import SACConfig
+    from curate.rl.config import SACConfig
 
     add_dataclass_args(p, TrainConfig)
     g = p.add_argument_group("SAC (curate.rl.sac.SACConfig)")
@@ -639,7 +639,7 @@ def configure_train(p: argparse.ArgumentParser) -> None:
 def run_train(args: argparse.Namespace) -> int:
     from curate.cliutil import dataclass_from_args
     from curate.metrics import to_text
-    from curate.rl.sac import SACConfig
+    from curate.rl.config import SACConfig
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
