@@ -47,8 +47,9 @@ class Ablation:
     """Run the air-only ``pre`` stage that fills the pre-collected buffer."""
     reward_curriculum: bool = False
     """Stage 1 learns from the grasp terms alone (G and Q1); later stages get the full reward."""
-    warm_start: bool = True
-    """Allow the scripted warm start (the trainer's deviation from the paper)."""
+    warm_start: bool | None = None
+    """The scripted warm start (a deviation from the paper): None as ``--warm-start`` says,
+    True on, False off."""
 
 
 ABLATIONS: dict[str, Ablation] = {a.name: a for a in (
@@ -73,6 +74,7 @@ ABLATIONS: dict[str, Ablation] = {a.name: a for a in (
     Ablation("reward_curriculum", "stage 1 on the grasp terms alone, then the full reward", reward_curriculum=True),
     Ablation("paper_recipe", "the paper's recipe as written: no scripted warm start, no behaviour cloning",
              warm_start=False),
+    Ablation("warm_start", "with the scripted warm start and behaviour cloning (the deviation)", warm_start=True),
 )}
 
 

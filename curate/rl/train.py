@@ -89,8 +89,9 @@ class TrainConfig:
     """Yaws (degrees) of the validation episodes, one episode per object and yaw."""
     train_yaw_range_deg: float = 45.0
     """Training episodes draw the object's yaw in +-this (augmentation; eval keeps the env's)."""
-    warm_start: str = "scripted"
-    """``scripted``: demonstrations of curate.rl.scripted fill the buffer first; ``none``."""
+    warm_start: str = "none"
+    """``none``: the paper's recipe; ``scripted``: demonstrations of curate.rl.scripted fill
+    the buffer and the actor is cloned on one strategy first (a deviation, docs/training.md)."""
     demo_yaws: list[float] = field(default_factory=lambda: [0.0, 40.0])
     """Yaws of the scripted demonstrations (one episode per object, strategy and yaw)."""
     bc_updates: int = 1500
@@ -342,7 +343,7 @@ class Trainer:
         p = self.progress
         # The warm start precedes whichever stage comes first (stage 1, or pre / 2 when an
         # ablation leaves stage 1 out), so curriculum ablations keep it.
-        if self.cfg.warm_start == "scripted" and self.ablation.warm_start and not p.warm_started:
+        if self.warm_start_on() and not p.warm_started:
             self.warm_start()
         if stage == "pre" and p.stage_steps["pre"] == 0:
             ck.save_snapshot(self, "stage1")
@@ -375,6 +376,11 @@ class Trainer:
             bar.close()
         p.stage_done[stage] = True
         ck.save(self)
+
+    def warm_start_on(self) -> bool:
+        if self.ablation.warm_start is not None:
+            return self.ablation.warm_start
+        return self.cfg.warm_start == "scripted"
 
     def make_task(self, stage: str) -> Any:
         from curate.rl.rollout import Task
