@@ -25,8 +25,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def train(name: str, manifest: str, steps: int, val_every: int, workers: int, seed: int) -> Path:
-    out = ROOT / "policies" / "ablations" / name
+def train(name: str, manifest: str, steps: int, val_every: int, workers: int, seed: int, folder: Path) -> Path:
+    out = folder / name
     cmd = [sys.executable, "-m", "curate.cli", "train", "--manifest", manifest, "--out", str(out),
            "--steps", str(steps), "--val-every", str(val_every), "--workers", str(workers), "--seed", str(seed),
            "--ablation", name, "--no-final-eval", "--no-progress"]
@@ -54,13 +54,16 @@ def summary(rows: list[tuple[str, Path, dict]], reference: Path) -> str:
              f"Same manifest, budget, seed, episodes and yaws as `{reference.relative_to(ROOT)}` (the full "
              "method). Each row is paired episode by episode with passive and with the full method: "
              "wins/losses of the row, exact McNemar p.", "", head, "|---|" + "---|---|---|" * len(splits)]
+    def label(doc: dict, s: str) -> str:
+        return next(k for k in doc["splits"][s]["rows"] if k not in ("passive", "wsg50", "random"))
+
     for name, folder, doc in rows:
         cells = []
         for s in splits:
             r = doc["splits"][s]["rows"]
-            pol = next(k for k in r if k not in ("passive", "wsg50", "random"))
+            pol = label(doc, s)
             mine = folder / "eval" / f"{s.replace(':', '-')}-{pol}.json"
-            full = reference / "eval" / f"{s.replace(':', '-')}-{reference.name}.json"
+            full = reference / "eval" / f"{s.replace(':', '-')}-{label(rows[0][2], s)}.json"
             passive = folder / "eval" / f"{s.replace(':', '-')}-passive.json"
             vs_full = "–" if folder == reference else _vs(mine, full)
             cells.append(f"{r[pol]['S']:.1f} [{r[pol]['S_ci'][0]:.0f}, {r[pol]['S_ci'][1]:.0f}] | "
@@ -80,12 +83,13 @@ def main() -> None:
     ap.add_argument("--reference", required=True, help="the shipped policy folder (its eval.json sets the episodes)")
     ap.add_argument("--ablations", nargs="+", default=["chi1_0", "no_f", "no_curriculum"])
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--folder", default="policies/ablations", help="where the rows train and the table goes")
     a = ap.parse_args()
     ref = ROOT / a.reference
     cfg = json.loads((ref / "config.json").read_text())["train"]
     ev = json.loads((ref / "eval.json").read_text())
-    rows = [("full method (" + ref.name + ")", ref, ev)]
-    folder = ROOT / "policies" / "ablations"
+    rows = [(f"full method ({ref.relative_to(ROOT)})", ref, ev)]
+    folder = ROOT / a.folder
     # Rows evaluated by an earlier invocation on the same episodes are reused (delete a row's
     # eval.json to evaluate it again).
     done = {p.parent.name: json.loads(p.read_text()) for p in sorted(folder.glob("*/eval.json"))}
@@ -95,7 +99,7 @@ def main() -> None:
         if same:
             rows.append((name, folder / name, done[name]))
             continue
-        out = train(name, a.manifest, cfg["steps"], cfg["val_every"], a.workers, cfg["seed"])
+        out = train(name, a.manifest, cfg["steps"], cfg["val_every"], a.workers, cfg["seed"], folder)
         doc = policy_report(out, a.manifest, splits=list(ev["splits"]), baselines=["passive"],
                             episodes_per_object=ev["episodes_per_object"], yaw_range_deg=ev["yaw_range_deg"],
                             workers=a.workers, seed=ev["seed"], log_policy=False, progress=False)
