@@ -28,12 +28,11 @@ import numpy as np
 import torch
 
 from curate.errors import CurateError
+from curate.store import atomic_write_bytes
 
 
 def write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=_jsonable) + "\n")
-    os.replace(tmp, path)
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True, default=_jsonable) + "\n").encode())
 
 
 def _jsonable(x: Any) -> Any:
@@ -44,15 +43,15 @@ def _jsonable(x: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-def _save_tensors(state: dict[str, torch.Tensor], path: Path) -> None:
-    from safetensors.torch import save_file
+def save_tensors(state: dict[str, torch.Tensor], path: Path) -> None:
+    """Write tensors as safetensors, atomically (curate.store.atomic_write_bytes)."""
+    from safetensors.torch import save
 
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(tmp))
-    os.replace(tmp, path)
+    atomic_write_bytes(path, save({k: v.detach().contiguous().cpu() for k, v in state.items()}))
 
 
-def _load_tensors(path: Path) -> dict[str, torch.Tensor]:
+def load_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """Tensors of a safetensors file, or CurateError naming it (never pickle)."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -88,7 +87,7 @@ def save_policy(tr: Any) -> None:
     state = {f"actor.{k}": v for k, v in tr.sac.actor.state_dict().items()}
     if tr.sac.encoder is not None:
         state.update({f"encoder.{k}": v for k, v in tr.sac.encoder.state_dict().items()})
-    _save_tensors(state, tr.out / "policy.safetensors")
+    save_tensors(state, tr.out / "policy.safetensors")
 
 
 def _committed_state(tr: Any) -> dict[str, torch.Tensor]:
@@ -127,7 +126,7 @@ def save(tr: Any) -> None:
     state = {f"sac.{k}": v for k, v in s.state_dict().items()}
     for name, opt in s.optimizers().items():
         state.update(_optimizer_tensors(opt, f"opt.{name}"))
-    _save_tensors(state, tmp / "state.safetensors")
+    save_tensors(state, tmp / "state.safetensors")
     arrays = {f"self.{k}": v for k, v in tr.self_buf.state_dict().items()}
     arrays.update({f"pre.{k}": v for k, v in tr.pre_buf.state_dict().items()})
     arrays.update(tr.table.state_dict())
@@ -136,14 +135,11 @@ def save(tr: Any) -> None:
     write_json(tmp / "progress.json", prog)
     final = ck / f"ckpt-{n}"
     os.replace(tmp, final)
-    latest = ck / "LATEST"
-    tl = ck / f"LATEST.tmp{os.getpid()}"
-    tl.write_text(final.name + "\n")
-    os.replace(tl, latest)
+    atomic_write_bytes(ck / "LATEST", (final.name + "\n").encode())
     for old in ck.iterdir():
         if old.name not in (final.name, "LATEST") and (old.name.startswith("ckpt-") or old.name.startswith("tmp-")):
             shutil.rmtree(old, ignore_errors=True)
-    _save_tensors(_committed_state(tr), tr.out / "resume.safetensors")
+    save_tensors(_committed_state(tr), tr.out / "resume.safetensors")
     write_json(tr.out / "progress.json", prog)
     plot_curve(tr)
 
@@ -166,7 +162,7 @@ def load(tr: Any) -> str:
     latest = ck / "LATEST"
     if latest.is_file():
         folder = ck / latest.read_text().strip()
-        state = _load_tensors(folder / "state.safetensors")
+        state = load_tensors(folder / "state.safetensors")
         sac_state = {k[4:]: v for k, v in state.items() if k.startswith("sac.")}
         tr.sac.load_state_dict(sac_state)
         for name, opt in tr.sac.optimizers().items():
@@ -181,7 +177,7 @@ def load(tr: Any) -> str:
     committed = tr.out / "resume.safetensors"
     if not committed.is_file() or not (tr.out / "progress.json").is_file():
         raise CurateError(f"{tr.out}: nothing to resume (no checkpoint/LATEST and no resume.safetensors + progress.json)")
-    state = _load_tensors(committed)
+    state = load_tensors(committed)
     s = tr.sac
     for name, net in (("actor", s.actor), ("q1", s.q1), ("q2", s.q2), ("encoder", s.encoder)):
         if net is not None:
@@ -198,11 +194,11 @@ def load(tr: Any) -> str:
 
 def save_snapshot(tr: Any, name: str) -> None:
     """The networks at a stage boundary (stage 2 starts from the stage-1 weights)."""
-    _save_tensors({k: v for k, v in tr.sac.state_dict().items()}, tr.out / f"snapshot-{name}.safetensors")
+    save_tensors({k: v for k, v in tr.sac.state_dict().items()}, tr.out / f"snapshot-{name}.safetensors")
 
 
 def load_snapshot(tr: Any, name: str) -> None:
-    tr.sac.load_state_dict(_load_tensors(tr.out / f"snapshot-{name}.safetensors"))
+    tr.sac.load_state_dict(load_tensors(tr.out / f"snapshot-{name}.safetensors"))
 
 
 def plot_curve(tr: Any) -> None:

@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from curate.store import atomic_write_bytes
 
 
 def _root() -> Path:
@@ -53,12 +56,11 @@ def save(key: str, outs: list[Any]) -> Path:
     meta = [{"task": dataclasses.asdict(o.task), "infos": o.infos, "result": o.result,
              "version": o.version, "worker": o.worker} for o in outs]
     path = root / f"{key}.npz"
-    tmp = root / f"{key}.tmp{os.getpid()}.npz"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, obs=np.concatenate([o.obs for o in outs]), next_obs=np.concatenate([o.next_obs for o in outs]),
-                 action=np.concatenate([o.action for o in outs]), lengths=lens,
-                 meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    np.savez(buf, obs=np.concatenate([o.obs for o in outs]), next_obs=np.concatenate([o.next_obs for o in outs]),
+             action=np.concatenate([o.action for o in outs]), lengths=lens,
+             meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 

@@ -39,7 +39,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -51,8 +50,8 @@ import numpy as np
 from curate.cliutil import add_dataclass_args, dataclass_from_args
 from curate.errors import CurateError
 from curate.seeding import derive_seed, rng_for
-from curate.sim.encoder import FEATURE_DIM
-from curate.store import sha256_file
+from curate.sim.encoder import FEATURE_DIM, check_cloud
+from curate.store import atomic_write_bytes, sha256_file
 
 FORMAT = "curate-dgcnn-encoder"
 FORMAT_VERSION = 1
@@ -257,12 +256,7 @@ def subsample(points: np.ndarray, normals: np.ndarray, n_points: int,
     given (training), else by a generator seeded from the cloud's own bytes, so the same cloud
     always gives the same view.
     """
-    pts = np.asarray(points, dtype=np.float64)
-    nrm = np.asarray(normals, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape or len(pts) < 2:
-        raise CurateError(f"point cloud must be (n>=2, 3) points with matching normals, got {pts.shape} / {nrm.shape}")
-    if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
-        raise CurateError("point cloud has non-finite values")
+    pts, nrm = check_cloud(points, normals, min_points=2)
     if rng is None:
         rng = rng_for(0, "dgcnn-subsample", cloud_digest(points))
     pick = rng.choice(len(pts), n_points, replace=len(pts) < n_points)
@@ -515,12 +509,6 @@ def _loss_parts(pred: Any, target: Any, mask: Any, n_scalar: int, geometric_weig
     return (1 - geometric_weight) * scalar + geometric_weight * geometric, scalar, geometric
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def train_encoder(manifest: str | Path, out: str | Path, config: EncoderTrainConfig | None = None, *,
                   progress: bool = True, **overrides: Any) -> dict[str, Any]:
     """Fit a DGCNN to a manifest's train objects and write the encoder folder ``out``.
@@ -684,9 +672,9 @@ def train_encoder(manifest: str | Path, out: str | Path, config: EncoderTrainCon
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     # encoder.json last: a folder only becomes loadable once its weights and config are whole.
-    _atomic_write(folder / WEIGHTS_FILE, weights)
-    _atomic_write(folder / CONFIG_FILE, (json.dumps(record, indent=1, sort_keys=True) + "\n").encode())
-    _atomic_write(folder / HOOK_FILE, (json.dumps({"factory": FACTORY}, indent=1) + "\n").encode())
+    atomic_write_bytes(folder / WEIGHTS_FILE, weights)
+    atomic_write_bytes(folder / CONFIG_FILE, (json.dumps(record, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(folder / HOOK_FILE, (json.dumps({"factory": FACTORY}, indent=1) + "\n").encode())
     return record
 
 

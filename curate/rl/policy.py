@@ -87,8 +87,7 @@ def actor_from_config(cfg: dict[str, Any]) -> Actor:
 
 def load_policy(path: str | Path, deterministic: bool = True) -> SACPolicy:
     """The trained policy in folder ``path`` (``config.json`` + ``policy.safetensors``)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from curate.rl.checkpoint import load_tensors
 
     p = Path(path)
     cfg_path, w_path = p / "config.json", p / "policy.safetensors"
@@ -98,9 +97,9 @@ def load_policy(path: str | Path, deterministic: bool = True) -> SACPolicy:
     try:
         cfg = json.loads(cfg_path.read_text())
         actor = actor_from_config(cfg)
-        state = load_file(str(w_path))
-    except (json.JSONDecodeError, KeyError, SafetensorError, OSError) as e:
-        raise CurateError(f"{w_path}: cannot load the policy ({e})") from e
+    except (json.JSONDecodeError, KeyError, OSError) as e:
+        raise CurateError(f"{cfg_path}: cannot read the policy's config ({e})") from e
+    state = load_tensors(w_path)
     actor_state = {k[len("actor."):]: v for k, v in state.items() if k.startswith("actor.")}
     try:
         actor.load_state_dict(actor_state)

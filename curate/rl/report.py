@@ -48,10 +48,9 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
         rows: dict[str, Any] = {}
         paths: dict[str, Path] = {}
         for name in [str(pdir), *baselines]:
-            gripper = get_policy(name).gripper
+            # evaluate() adds the policy's own env settings (its encoder, an ablation's mode).
+            gripper = pol.gripper if name == str(pdir) else get_policy(name).gripper
             cfg = EnvConfig(gripper=gripper, yaw_range_deg=yaw_range_deg)
-            if name == str(pdir):
-                cfg = dataclasses.replace(cfg, **pol.env_overrides)
             label = pdir.name if name == str(pdir) else name
             log_dir = None
             if log_policy and name == str(pdir):

@@ -110,11 +110,11 @@ class Runner:
         self.version = -1
 
     def _load(self, need: int) -> None:
-        from safetensors.torch import load_file
+        from curate.rl.checkpoint import load_tensors
 
         if self.version >= need:
             return
-        state = load_file(self.spec.weights_path)
+        state = load_tensors(Path(self.spec.weights_path))
         version = int(state.pop("version").item())
         self.actor.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("actor.")})
         if self.encoder is not None:
@@ -232,12 +232,11 @@ class RolloutPool:
 def publish_weights(path: Path, version: int, actor: Any, encoder: Any = None) -> None:
     """Write the actor (and encoder) for the workers, atomically (tmp + rename)."""
     import torch
-    from safetensors.torch import save_file
 
-    state = {f"actor.{k}": v.detach().contiguous() for k, v in actor.state_dict().items()}
+    from curate.rl.checkpoint import save_tensors
+
+    state = {f"actor.{k}": v for k, v in actor.state_dict().items()}
     if encoder is not None:
-        state.update({f"encoder.{k}": v.detach().contiguous() for k, v in encoder.state_dict().items()})
+        state.update({f"encoder.{k}": v for k, v in encoder.state_dict().items()})
     state["version"] = torch.tensor([version], dtype=torch.int64)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    save_file(state, str(tmp))
-    os.replace(tmp, path)
+    save_tensors(state, path)

@@ -57,6 +57,19 @@ class Encoder(Protocol):
         ...
 
 
+def check_cloud(points: np.ndarray, normals: np.ndarray, min_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """points, normals as (n, 3) float64, or CurateError: wrong shapes, fewer than
+    ``min_points`` points, or non-finite values."""
+    pts = np.asarray(points, dtype=np.float64)
+    nrm = np.asarray(normals, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape or len(pts) < min_points:
+        raise CurateError(f"point cloud must be (n>={min_points}, 3) points with matching normals, "
+                          f"got {pts.shape} / {nrm.shape}")
+    if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
+        raise CurateError("point cloud has non-finite values")
+    return pts, nrm
+
+
 def _density(counts: np.ndarray) -> np.ndarray:
     counts = counts.astype(np.float64).ravel()
     total = counts.sum()
@@ -82,12 +95,7 @@ class GeometricEncoder:
         self.triples = triples
 
     def encode(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        pts = np.asarray(points, dtype=np.float64)
-        nrm = np.asarray(normals, dtype=np.float64)
-        if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape or len(pts) < 8:
-            raise CurateError(f"point cloud must be (n>=8, 3) points with matching normals, got {pts.shape} / {nrm.shape}")
-        if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
-            raise CurateError("point cloud has non-finite values")
+        pts, nrm = check_cloud(points, normals, min_points=8)
         # Seed from the data itself: the same cloud always gives the same triples.
         digest = hashlib.sha256(pts.astype(np.float32).tobytes()).hexdigest()
         rng = rng_for(0, "geometric-encoder", digest)
