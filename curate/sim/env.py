@@ -65,6 +65,12 @@ class EnvConfig:
     pin_lateral_friction: float = 1.0
     """Lateral friction of the pins, fingers and jaws. PyBullet multiplies it with the object's,
     so 1.0 makes the contact's coefficient the paper's 0.2."""
+    pin_rolling_friction: float = 0.0
+    """Rolling friction of the pins, fingers and jaws (0: the paper's bench). PyBullet combines
+    it as ``r_gripper * mu_object + r_object * mu_gripper``; Fit2Form's fingers use 1."""
+    pin_spinning_friction: float = 0.0
+    """Spinning (torsional) friction of the pins, fingers and jaws, combined as rolling is
+    (0: the paper's bench; Fit2Form's fingers use 1)."""
     yaw_range_deg: float = 0.0
     """Random object rotation about z at reset, uniform in +-range degrees (rotation sweeps)."""
     lift_height_m: float = 0.30
@@ -244,6 +250,8 @@ class PinPressionEnv(gymnasium.Env):
             object_lateral_friction=cfg.object_lateral_friction,
             object_rolling_friction=cfg.object_rolling_friction,
             pin_lateral_friction=cfg.pin_lateral_friction,
+            pin_rolling_friction=cfg.pin_rolling_friction,
+            pin_spinning_friction=cfg.pin_spinning_friction,
         )
         self._client: int | None = None
         self._scene: sc.Scene | None = None

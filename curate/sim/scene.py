@@ -38,6 +38,13 @@ class PhysicsConfig:
     """Object's rolling friction (paper: 0.001)."""
     pin_lateral_friction: float = 1.0
     """Pins' (and jaws', palm's) lateral friction. PyBullet multiplies it with the object's."""
+    pin_rolling_friction: float = 0.0
+    """Gripper links' rolling friction. PyBullet combines rolling friction as
+    ``r_a * mu_b + r_b * mu_a`` (not a product), so with 0 here a contact gets the object's
+    0.001 times the pin's lateral friction. Fit2Form's fingers use 1 (``wsg50-f2f``)."""
+    pin_spinning_friction: float = 0.0
+    """Gripper links' spinning (torsional) friction, combined as rolling friction is. PyBullet
+    adds the spinning row only to contacts whose combined rolling friction is positive."""
     ground_lateral_friction: float = 1.0
     """Ground plane's lateral friction (plane.urdf's own value)."""
     grasp_xy: tuple[float, float] = (0.0, 0.0)
@@ -197,8 +204,9 @@ def build_scene(
         link_slot = {}
     for link in range(-1, p.getNumJoints(grip, physicsClientId=c)):
         p.changeDynamics(
-            grip, link, lateralFriction=physics.pin_lateral_friction, rollingFriction=0.0,
-            spinningFriction=0.0, physicsClientId=c,
+            grip, link, lateralFriction=physics.pin_lateral_friction,
+            rollingFriction=physics.pin_rolling_friction,
+            spinningFriction=physics.pin_spinning_friction, physicsClientId=c,
         )
         # Checked because changeDynamics ignores a whole call on a link silently when it also
         # carries a base-only keyword (linearDamping, angularDamping).
