@@ -1,4 +1,6 @@
-"""Baseline policies of the paper: ``wsg50``, ``passive`` and ``random``.
+"""Baseline policies of the paper: ``wsg50``, ``passive`` and ``random``, plus ``wsg50-f2f``
+(the WSG50 as Fit2Form configures it) and the first, one-step versions ``passive-1step`` and
+``wsg50-1step``.
 
 A policy maps a flat observation to an action (see docs/observation.md). Baselines need no
 training; they read the pin count from the observation's length, so they work for every grid.
@@ -7,7 +9,7 @@ training; they read the pin count from the observation's length, so they work fo
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -40,24 +42,79 @@ def _n_pins(obs: np.ndarray) -> int:
     return 2 * grid_from_observation_size(int(np.asarray(obs).shape[-1])) ** 2
 
 
+def _extensions(obs: np.ndarray) -> np.ndarray:
+    """Pin (or jaw slot) extensions of a flat observation, metres: ``(n_pins,)``."""
+    from curate.sim.env import split_observation
+
+    obs = np.asarray(obs)
+    n = _n_pins(obs)
+    return np.asarray(split_observation(obs, int(round((n // 2) ** 0.5)))["pin_extension"], np.float64)
+
+
+SETTLE_TOL_M = 0.001
+"""A squeeze has settled when no pin or jaw moved more than this over one 0.25 s step."""
+MAX_PRESS_STEPS = 8
+"""Ground steps a settling squeeze presses at most before it lifts anyway."""
+
+
 class SqueezeThenLift:
-    """Close fully (pins or jaws to full travel), then lift at the end of that step.
+    """Close fully (pins or jaws to full travel), press, then lift with everything held (GtL).
 
     The drives are force limited, so "full travel" means: move until the object stops them,
-    then press with the grasp force. chi1 and chi2 both fire, so the episode is one ground
-    adjustment followed by a grasp-then-lift (GtL).
+    then press with the grasp force. With ``press_steps=None`` the squeeze presses until it
+    has settled: the lift is asked for (chi1) at the first step whose observation shows no
+    pin or jaw moved more than ``settle_tol_m`` since the previous one, so it starts after
+    that step's further 0.25 s of pressing; ``max_press_steps`` caps the wait. With a number,
+    chi1 is raised at that step, i.e. the gripper presses ``press_steps`` ground steps.
+    ``press_steps=1`` is the first version of these baselines (``passive-1step``), whose lift
+    began when the pins had barely arrived (docs/physics.md, "Baseline timing").
+
+    ``env_overrides`` are env settings the baseline stands for (``wsg50-f2f``: Fit2Form's jaw
+    force and finger frictions); ``curate eval`` applies them to fields left at their defaults.
     """
 
-    def __init__(self, name: str, gripper: str):
+    def __init__(self, name: str, gripper: str, press_steps: int | None = None,
+                 settle_tol_m: float = SETTLE_TOL_M, max_press_steps: int = MAX_PRESS_STEPS,
+                 env_overrides: dict[str, Any] | None = None):
+        if press_steps is not None and press_steps < 1:
+            raise CurateError(f"{name}: press_steps must be at least 1, not {press_steps}")
         self.name = name
         self.gripper = gripper
+        self.press_steps = press_steps
+        self.settle_tol_m = float(settle_tol_m)
+        self.max_press_steps = int(max_press_steps)
+        self.env_overrides = dict(env_overrides or {})
+        self._prev: np.ndarray | None = None
+        self._step = 0
 
     def reset(self, seed: int | None) -> None:
-        """Deterministic: nothing to seed."""
+        """Deterministic: nothing to seed; forget the last episode's extensions."""
+        self._prev = None
+        self._step = 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         n = _n_pins(obs)
-        return np.concatenate([np.full(n, TRAVEL_M), [1.0, 1.0]]).astype(np.float32)
+        k = self._step
+        self._step += 1
+        if self.press_steps is not None:
+            lift = k + 1 >= self.press_steps
+        else:
+            ext = _extensions(obs)
+            # Step 0 sees the retracted pins, so the earliest test compares steps 1 and 2.
+            settled = (self._prev is not None and k >= 2
+                       and float(np.abs(ext - self._prev).max()) <= self.settle_tol_m)
+            self._prev = ext
+            lift = settled or k + 1 >= self.max_press_steps
+        chi = 1.0 if lift else 0.0
+        return np.concatenate([np.full(n, TRAVEL_M), [chi, chi]]).astype(np.float32)
+
+
+F2F_OVERRIDES: dict[str, Any] = {
+    "force_mode": "total", "force_n": 1.0, "pin_lateral_friction": 1.0,
+    "pin_rolling_friction": 1.0, "pin_spinning_friction": 1.0,
+}
+"""Fit2Form's WSG50: ``max_grasp_force`` 1.0 N per jaw; lateral, rolling and spinning friction 1
+on the fingers (docs/physics.md, "The WSG50 as Fit2Form runs it")."""
 
 
 class RandomPolicy:
@@ -82,18 +139,39 @@ class RandomPolicy:
         return np.concatenate([pins, [chi1, 0.0]]).astype(np.float32)
 
 
-BASELINES = ("wsg50", "passive", "random")
+BASELINES = ("wsg50", "wsg50-f2f", "passive", "random", "passive-1step", "wsg50-1step")
+"""Baseline names. ``passive-fixed:N`` / ``wsg50-fixed:N`` press N ground steps, then lift."""
+
+
+def _baseline(name: str) -> Policy | None:
+    """The baseline called ``name``, or None."""
+    if name == "wsg50":
+        return SqueezeThenLift("wsg50", "wsg50")
+    if name == "wsg50-f2f":
+        return SqueezeThenLift("wsg50-f2f", "wsg50", env_overrides=F2F_OVERRIDES)
+    if name == "passive":
+        return SqueezeThenLift("passive", "pin")
+    if name == "random":
+        return RandomPolicy()
+    if name in ("passive-1step", "wsg50-1step"):
+        return SqueezeThenLift(name, name.split("-")[0], press_steps=1)
+    for base in ("passive", "wsg50", "wsg50-f2f"):
+        if name.startswith(f"{base}-fixed:"):
+            try:
+                k = int(name.split(":", 1)[1])
+            except ValueError:
+                raise CurateError(f"{name!r}: the number of press steps must be an integer") from None
+            return SqueezeThenLift(name, "pin" if base == "passive" else "wsg50", press_steps=k,
+                                   env_overrides=F2F_OVERRIDES if base == "wsg50-f2f" else None)
+    return None
 
 
 def get_policy(name_or_path: str) -> Policy:
-    """A baseline by name (``wsg50``, ``passive``, ``random``), a scripted pin strategy
+    """A baseline by name (:data:`BASELINES`, ``passive-fixed:N``), a scripted pin strategy
     (``scripted:<name>``, curate.rl.scripted), or a trained policy folder (curate.rl.policy)."""
-    if name_or_path == "wsg50":
-        return SqueezeThenLift("wsg50", "wsg50")
-    if name_or_path == "passive":
-        return SqueezeThenLift("passive", "pin")
-    if name_or_path == "random":
-        return RandomPolicy()
+    base = _baseline(name_or_path)
+    if base is not None:
+        return base
     if name_or_path.startswith("scripted:"):
         from curate.rl.scripted import STRATEGIES, ScriptedPolicy
 
