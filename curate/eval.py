@@ -237,6 +237,21 @@ def _worker_close() -> None:
 
 
 # --------------------------------------------------------------------------- evaluate
+def with_policy_settings(config: Any, policy: Any) -> Any:
+    """The EnvConfig a policy runs under: ``config`` (None: the defaults with the policy's
+    gripper) with the policy's ``env_overrides`` (a trained policy's encoder and chi1 mode,
+    ``wsg50-f2f``'s jaw force and finger frictions) filled into the fields left at their
+    defaults, so that a sweep or an explicit flag still wins over them."""
+    from curate.sim.env import EnvConfig
+
+    overrides = dict(getattr(policy, "env_overrides", {}) or {})
+    if config is None:
+        return EnvConfig(gripper=policy.gripper, **overrides)
+    default = EnvConfig()
+    keep = {k: v for k, v in overrides.items() if getattr(config, k) == getattr(default, k)}
+    return dataclasses.replace(config, **keep) if keep else config
+
+
 def evaluate(
     manifest: str | Path,
     split: str,
@@ -274,18 +289,14 @@ def evaluate(
 
     from curate.baselines import get_policy
     from curate.metrics import make_table
-    from curate.sim.env import EnvConfig, PinPressionEnv
+    from curate.sim.env import PinPressionEnv
 
     manifest = Path(manifest).resolve()
     if not manifest.is_file():
         raise CurateError(f"{manifest}: no such manifest")
     pol = get_policy(policy)
     # A trained policy names the object encoder it was trained with; the env must use it.
-    overrides = dict(getattr(pol, "env_overrides", {}) or {})
-    if config is None:
-        config = EnvConfig(gripper=pol.gripper, **overrides)
-    elif overrides and config.encoder == EnvConfig().encoder:
-        config = dataclasses.replace(config, **overrides)
+    config = with_policy_settings(config, pol)
     if config.gripper != pol.gripper:
         raise CurateError(f"policy {pol.name!r} drives the {pol.gripper!r} gripper, but the env "
                           f"config asks for {config.gripper!r}")
@@ -407,7 +418,9 @@ def sweep(
 
 
 def write_sweep(summary: dict[str, Any], path: Path) -> Path:
-    """The sweep summary JSON and a PNG of S (%) and Q1 against the swept value."""
+    """The sweep summary JSON and a PNG of S (%) with its 95% Wilson interval, and Q1, against
+    the swept value. A summary of several policies (``"policies": {name: tables}``) draws one S
+    line per policy in one plot (the paper's robustness figure)."""
     import matplotlib
     import orjson
 
@@ -416,20 +429,48 @@ def write_sweep(summary: dict[str, Any], path: Path) -> Path:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(orjson.dumps(summary, option=orjson.OPT_INDENT_2 | orjson.OPT_SORT_KEYS) + b"\n")
-    x = summary["values"]
-    fig, ax = plt.subplots(figsize=(5, 3.4))
-    ax.plot(x, [t["overall"]["S"] for t in summary["tables"]], "o-", label="S (%)")
+    x = np.asarray(summary["values"], dtype=float)
+    runs = summary.get("policies") or {summary["tables"][0]["policy"]: summary["tables"]}
+    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    # Dodge the policies sideways a little so overlapping intervals stay readable.
+    dodge = 0.012 * (float(x.max() - x.min()) or 1.0)
+    for i, (name, tables) in enumerate(runs.items()):
+        xi = x + (i - (len(runs) - 1) / 2) * dodge if len(runs) > 1 else x
+        s = np.array([t["overall"]["S"] for t in tables], dtype=float)
+        ci = np.array([t["overall"].get("S_ci") or (v, v) for t, v in zip(tables, s)], dtype=float)
+        ax.errorbar(xi, s, yerr=np.abs(np.stack([s - ci[:, 0], ci[:, 1] - s])), fmt="o-", capsize=3,
+                    label=f"{name} S (%)")
     ax.set_xlabel(SWEEPS[summary["sweep"]][2])
-    ax.set_ylabel("S (%)")
+    ax.set_ylabel("S (%), 95% Wilson interval")
     ax.set_ylim(0, 100)
-    ax2 = ax.twinx()
-    ax2.plot(x, [t["overall"]["Q1"] or 0.0 for t in summary["tables"]], "s--", color="tab:purple", label="Q1")
-    ax2.set_ylabel("Q1")
-    ax.set_title(f"{summary['tables'][0]['policy']}: {summary['sweep']} sweep", fontsize=10)
+    if len(runs) == 1:
+        ax2 = ax.twinx()
+        ax2.plot(x, [t["overall"]["Q1"] or 0.0 for t in summary["tables"]], "s--", color="tab:purple", label="Q1")
+        ax2.set_ylabel("Q1")
+        ax.set_title(f"{summary['tables'][0]['policy']}: {summary['sweep']} sweep", fontsize=10)
+    else:
+        ax.legend(fontsize=8, loc="best")
+        ax.set_title(f"{summary['sweep']} sweep on {summary.get('split', '')}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path.with_suffix(".png"), dpi=100, metadata={"Software": "curate"})
     plt.close(fig)
     return path
+
+
+def sweep_policies(name: str, values: Sequence[float] | None, configs: dict[str, Any],
+                   manifest: str | Path, split: str, *, out_dir: Path, **kw: Any) -> dict[str, Any]:
+    """:func:`sweep` for several policies (``configs``: policy -> its EnvConfig) over the same
+    values, objects and seeds; each policy's tables go to ``out_dir/<policy>/``, and
+    ``out_dir/sweep-<name>.json`` (+ PNG) holds ``{"sweep", "field", "values", "split",
+    "policies": {policy: tables}}``."""
+    runs = {}
+    for pol, cfg in configs.items():
+        sub = sweep(name, values, cfg, manifest, split, pol, out_dir=out_dir / safe_name(pol), **kw)
+        runs[sub["tables"][0]["policy"]] = sub["tables"]
+        field, vals = sub["field"], sub["values"]
+    summary = {"sweep": name, "field": field, "values": vals, "split": split, "policies": runs}
+    write_sweep(summary, out_dir / f"sweep-{name}.json")
+    return summary
 
 
 # --------------------------------------------------------------------------- CLI
@@ -444,7 +485,10 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--manifest", required=True, help="manifest JSON built by `curate build`")
     p.add_argument("--split", default="test", help=f"{SPLIT_HELP} (default: test)")
-    p.add_argument("--policy", required=True, help="wsg50, passive, random, or a checkpoint path")
+    p.add_argument("--policy", required=True, action="append",
+                   help="a baseline (wsg50, wsg50-f2f, passive, random, passive-1step, ...), "
+                   "scripted:<strategy>, or a policy folder; with --sweep it may be given more than "
+                   "once to draw several policies in one plot")
     p.add_argument("--episodes", type=int, default=None, help="episodes to run (default: one per object)")
     p.add_argument("--episodes-per-object", type=int, default=None, metavar="K",
                    help="run K episodes per object, each with its own seed, and report per-object "
@@ -479,26 +523,41 @@ def run_eval(args: argparse.Namespace) -> int:
     from curate.metrics import to_text, write_table
 
     cls = _env_config_cls()
-    gripper = args.gripper or get_policy(args.policy).gripper
-    config = dataclass_from_args(cls, args, gripper=gripper)
-    name = run_name(args.policy, args.split, args.seed, manifest=Path(args.manifest).name.split(".")[0])
+    policies = list(dict.fromkeys(args.policy))
+    if len(policies) > 1 and not args.sweep:
+        raise CurateError("several --policy values need --sweep (one table per policy otherwise: "
+                          "run `curate eval` once per policy, then `curate compare`)")
+    # Each policy drives its own gripper unless --gripper says otherwise.
+    configs = {pol: dataclass_from_args(cls, args, gripper=args.gripper or get_policy(pol).gripper)
+               for pol in policies}
+    workers = args.workers
+    mname = Path(args.manifest).name.split(".")[0]
+    name = run_name(policies[0] if len(policies) == 1 else "+".join(policies), args.split, args.seed,
+                    manifest=mname)
     log_dir = Path(args.log_dir) if args.log_dir else Path("logs") / name
     if args.sweep:
         out_dir = Path(args.out).with_suffix("") if args.out else log_dir
-        summary = sweep(args.sweep, args.sweep_values, config, args.manifest, args.split, args.policy,
-                        out_dir=out_dir, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                        log=args.log, progress=args.progress,
-                        episodes_per_object=args.episodes_per_object)
-        for t in summary["tables"]:
-            print(f"{summary['field']} = {t['sweep']['value']}")
-            print(to_text(t))
-            print()
+        kw = dict(out_dir=out_dir, episodes=args.episodes, workers=workers, seed=args.seed,
+                  log=args.log, progress=args.progress, episodes_per_object=args.episodes_per_object)
+        if len(policies) == 1:
+            summary = sweep(args.sweep, args.sweep_values, configs[policies[0]], args.manifest,
+                            args.split, policies[0], **kw)
+            runs = {policies[0]: summary["tables"]}
+        else:
+            summary = sweep_policies(args.sweep, args.sweep_values, configs, args.manifest,
+                                     args.split, **kw)
+            runs = summary["policies"]
+        for pol, tables in runs.items():
+            for t in tables:
+                print(f"{pol}: {summary['field']} = {t['sweep']['value']}")
+                print(to_text(t))
+                print()
         print(f"wrote {out_dir / f'sweep-{args.sweep}.json'}")
         return 0
-    table, _ = evaluate(args.manifest, args.split, args.policy, config=config, episodes=args.episodes,
-                        workers=args.workers, seed=args.seed, log_dir=log_dir if args.log else None,
-                        progress=args.progress, log_hz=args.log_hz,
-                        episodes_per_object=args.episodes_per_object)
+    table, _ = evaluate(args.manifest, args.split, policies[0], config=configs[policies[0]],
+                        episodes=args.episodes, workers=workers, seed=args.seed,
+                        log_dir=log_dir if args.log else None, progress=args.progress,
+                        log_hz=args.log_hz, episodes_per_object=args.episodes_per_object)
     out = Path(args.out) if args.out else log_dir / "table.json"
     paths = write_table(table, out)
     print(to_text(table))
