@@ -154,7 +154,7 @@ def _baseline(name: str) -> Policy | None:
     if name == "random":
         return RandomPolicy()
     if name in ("passive-1step", "wsg50-1step"):
-        return SqueezeThenLift(name, name.split("-")[0], press_steps=1)
+        return SqueezeThenLift(name, "pin" if name.startswith("passive") else "wsg50", press_steps=1)
     for base in ("passive", "wsg50", "wsg50-f2f"):
         if name.startswith(f"{base}-fixed:"):
             try:
