@@ -2,7 +2,8 @@
 # Set up curate on a fresh Debian machine: system libraries, a virtual environment, the CPU
 # build of torch, then the package itself. Idempotent; re-running only checks.
 #   bash setup.sh          runtime dependencies
-#   bash setup.sh --dev    plus test tools (pytest, ruff) and headless Chromium for the gallery test
+#   bash setup.sh --dev    plus test tools (pytest, ruff), Ray (the curate[ray] extra, so its
+#                          test runs) and headless Chromium for the gallery test
 set -euo pipefail
 cd "$(dirname "$0")"
 DEV=0
@@ -29,7 +30,7 @@ PY=${PYTHON:-python3}
 # torch first, pinned: the CPU wheel is on this machine's disk, and a looser request would pull CUDA.
 quiet_pip .venv/bin/python -m pip install -q --disable-pip-version-check "torch==2.13.0"
 if ((DEV)); then
-  quiet_pip .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev]"
+  quiet_pip .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[dev,ray]"
 else
   quiet_pip .venv/bin/python -m pip install -q --disable-pip-version-check -e .
 fi

@@ -1,4 +1,11 @@
-"""Where the per-object pipeline runs: a local process pool.
+"""Where the work runs: a local process pool (the default) or Ray (``--backend ray``).
+
+This module is the one place that picks the backend. :func:`run_tasks` runs the build's
+per-object pipeline, :func:`map_unordered` eval's episodes, and ``curate.rl.rollout``'s pool
+asks :func:`ray_actors` for the trainer's rollout workers; the Ray side lives in
+:mod:`curate.ray_backend`, behind the ``curate[ray]`` extra.
+
+The local pool:
 
 Workers are started with ``spawn`` (no inherited PyBullet/OpenMP state) and run one object at
 a time. CoACD runs in its own child process below that, so it cannot take a worker down; if a
@@ -9,6 +16,7 @@ Each worker sends ``(object id, stage)`` on a queue so the progress bar can show
 
 from __future__ import annotations
 
+import argparse
 import multiprocessing as mp
 import os
 import queue
@@ -20,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from curate.config import Recipe
+from curate.errors import CurateError
 from curate.sources.base import SourceRecord
 
 
@@ -132,3 +141,101 @@ def _drain(q: Any, on_status: Callable[[int, str, str], None] | None) -> None:
             return
         if on_status:
             on_status(pid, oid, stage)
+
+
+# -- picking the backend --------------------------------------------------------------------
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where work runs."""
+
+    name: str = "local"
+    """``local``: processes on this machine; ``ray``: tasks and actors on a Ray cluster."""
+    address: str | None = None
+    """Ray address (``auto``, ``ray://HOST:10001``, ``HOST:6379``); None joins the instance
+    this process already started, else starts a local one (``ray`` only)."""
+
+    def __post_init__(self) -> None:
+        if self.name not in BACKENDS:
+            raise CurateError(f"unknown backend {self.name!r}; choose from {', '.join(BACKENDS)}")
+        if self.address and self.name != "ray":
+            raise CurateError("--address is a Ray cluster address: give it with --backend ray")
+
+    @property
+    def is_ray(self) -> bool:
+        return self.name == "ray"
+
+    def workers(self, asked: int | None) -> int:
+        """``asked``, or all the backend's CPUs when None or 0 (connects to Ray first)."""
+        if not self.is_ray:
+            return asked or default_workers()
+        from curate import ray_backend
+
+        cpus = ray_backend.connect(self.address, asked or None)
+        return asked or cpus
+
+
+LOCAL = Backend()
+
+
+def add_backend_args(p: argparse.ArgumentParser) -> None:
+    """``--backend local|ray`` and ``--address ADDR``."""
+    p.add_argument("--backend", choices=BACKENDS, default="local",
+                   help="where the work runs: local processes (default) or a Ray cluster (curate[ray])")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="Ray cluster address (auto, ray://HOST:10001); default: start a local Ray "
+                   "instance with --workers CPUs (see docs/cluster.md)")
+
+
+def backend_from_args(args: argparse.Namespace) -> Backend:
+    return Backend(getattr(args, "backend", "local") or "local", getattr(args, "address", None) or None)
+
+
+def run_tasks(
+    tasks: Iterable[Task],
+    recipe: Recipe,
+    store_root: Path,
+    workers: int,
+    on_status: Callable[[int, str, str], None] | None = None,
+    backend: Backend = LOCAL,
+) -> Iterator[tuple[str, dict[str, Any], bool]]:
+    """The build's per-object pipeline on ``backend``; yields (id, result, cached) as they end."""
+    if backend.is_ray:
+        from curate import ray_backend
+
+        ray_backend.connect(backend.address, workers)
+        return ray_backend.run_pipeline(tasks, recipe, str(store_root), workers, on_status, _crash_result)
+    return run_local(tasks, recipe, store_root, workers, on_status=on_status)
+
+
+def map_unordered(
+    fn: Callable[[Any], Any],
+    items: list[Any],
+    workers: int,
+    initializer: Callable[..., None] | None = None,
+    initargs: tuple = (),
+    backend: Backend = LOCAL,
+) -> Iterator[Any]:
+    """``fn(item)`` for each item on ``workers`` processes (each set up once by
+    ``initializer(*initargs)``), yielded as they finish; ``fn`` and ``initializer`` must be
+    module-level functions."""
+    if backend.is_ray:
+        from curate import ray_backend
+
+        ray_backend.connect(backend.address, workers)
+        yield from ray_backend.map_unordered(fn, items, workers, initializer, initargs)
+        return
+    # spawn: a forked child would share the parent's PyBullet and OpenMP state.
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(max(1, min(workers, len(items))), initializer=initializer, initargs=initargs) as pool:
+        yield from pool.imap_unordered(fn, items)
+
+
+def ray_actors(cls: type, args: list[tuple], backend: Backend) -> Any:
+    """``len(args)`` Ray actors of ``cls`` behind a submit/get queue (``ray_backend.ActorQueue``)."""
+    from curate import ray_backend
+
+    ray_backend.connect(backend.address, len(args))
+    return ray_backend.ActorQueue(cls, args)

@@ -1,8 +1,8 @@
 """recipe -> records -> pipeline on a backend -> sets -> manifest.
 
 ``curate build [RECIPE] [--out PATH] [--store DIR] [--workers N] [--limit N] [--seed N]
-[--source KIND:PATH ...]``. With neither a recipe nor ``--source`` it builds
-``manifests/default.toml``.
+[--source KIND:PATH ...] [--backend local|ray [--address ADDR]]``. With neither a recipe nor
+``--source`` it builds ``manifests/default.toml``.
 """
 
 from __future__ import annotations
@@ -169,9 +169,15 @@ def build(
     limit: int | None = None,
     progress: bool = False,
     seed: int | None = None,
+    backend: Any = None,
 ) -> BuildResult:
-    """Build ``recipe`` into a manifest (see the module docstring). Rejections never fail it."""
-    from curate.backends import Task, default_workers, run_local
+    """Build ``recipe`` into a manifest (see the module docstring). Rejections never fail it.
+
+    ``backend``: a ``curate.backends.Backend`` (None: the local process pool).
+    """
+    import functools
+
+    from curate.backends import LOCAL, Task, run_tasks
 
     t0 = time.perf_counter()
     if limit is not None:
@@ -182,7 +188,8 @@ def build(
     out = out.resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     st = Store(store)
-    workers = workers or default_workers()
+    backend = backend or LOCAL
+    workers = backend.workers(workers)
     log_path = out.with_suffix(".log") if out.suffix == ".json" else out.with_name(out.name + ".log")
     handler = logging.FileHandler(log_path, mode="w", encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
@@ -192,7 +199,8 @@ def build(
     # (and everything with -v).
     log.propagate = logging.getLogger().isEnabledFor(logging.DEBUG)
     try:
-        return _build(recipe, out, st, workers, progress, t0, log_path, Task, run_local)
+        run = functools.partial(run_tasks, backend=backend)
+        return _build(recipe, out, st, workers, progress, t0, log_path, Task, run)
     finally:
         log.removeHandler(handler)
         handler.close()
@@ -324,15 +332,20 @@ def configure_build(p: argparse.ArgumentParser) -> None:
     p.add_argument("recipe", nargs="?", type=Path, help="recipe TOML (default: manifests/default.toml)")
     p.add_argument("--out", type=Path, help="manifest path (default: manifests/<name>.manifest.json)")
     p.add_argument("--store", type=Path, help="object store folder (default: $CURATE_STORE or ~/.cache/curate/store)")
-    p.add_argument("--workers", type=int, help="worker processes (default: all cores)")
+    p.add_argument("--workers", type=int, help="worker processes (default: all cores; with --backend ray: the cluster's CPUs)")
     p.add_argument("--limit", type=int, help="keep at most N objects over all sources (0 = all; overrides the recipe)")
     p.add_argument("--seed", type=int, help="root seed (overrides the recipe)")
     p.add_argument("--source", action="append", default=[], metavar="KIND:PATH",
                    help="add a source; with no recipe, build just these with the default settings")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from curate.backends import add_backend_args
+
+    add_backend_args(p)
 
 
 def run_build(args: argparse.Namespace) -> int:
+    from curate.backends import backend_from_args
+
     if args.recipe is not None:
         recipe = load_recipe(args.recipe)
         if args.source:
@@ -342,6 +355,6 @@ def run_build(args: argparse.Namespace) -> int:
     else:
         recipe = load_recipe(DEFAULT_RECIPE)
     res = build(recipe, out=args.out, store=args.store, workers=args.workers, limit=args.limit,
-                progress=not args.no_progress, seed=args.seed)
+                progress=not args.no_progress, seed=args.seed, backend=backend_from_args(args))
     print(format_build_summary(res.summary))
     return 0

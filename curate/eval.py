@@ -42,7 +42,7 @@ SWEEPS: dict[str, tuple[str, tuple[float, ...], str]] = {
 
 # Flags of `curate eval` itself: EnvConfig fields with these names are not turned into flags.
 _OWN_FLAGS = {"manifest", "split", "policy", "episodes", "episodes_per_object", "workers", "seed",
-              "log_dir", "out", "sweep", "sweep_values", "log", "progress"}
+              "log_dir", "out", "sweep", "sweep_values", "log", "progress", "backend", "address"}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -265,6 +265,7 @@ def evaluate(
     progress: bool = True,
     log_hz: float = 20.0,
     episodes_per_object: int | None = None,
+    backend: Any = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Evaluate ``policy`` on ``split`` of ``manifest``.
 
@@ -276,7 +277,8 @@ def evaluate(
         episodes: number of episodes (None: one per object of the split).
         episodes_per_object: K episodes per object (``K * len(ids)`` in all, each object K
             times, each episode its own seed); exclusive with ``episodes``.
-        workers: worker processes (1 runs in this process).
+        workers: worker processes (1 runs in this process, unless on Ray).
+        backend: a ``curate.backends.Backend`` for the workers (None: local processes).
         seed: run seed; episode seeds derive from it.
         log_dir: folder for the MCAP logs, or None for no logs.
         progress: show a tqdm bar on stderr.
@@ -344,23 +346,20 @@ def evaluate(
     results: list[dict[str, Any]] = []
     bar = tqdm(total=n, desc=f"eval {run_meta['policy']} {split}", unit="ep", disable=not progress, leave=False)
     try:
-        if workers <= 1:
+        if workers <= 1 and not (backend and backend.is_ray):
             factory = _writer_factory(log_path) if log_path is not None else None
             for k, oid, s in tasks:
                 results.append(run_episode(env, pol, oid, s, k, factory, run_meta))
                 bar.update(1)
             env.close()
         else:
-            import multiprocessing as mp
+            from curate.backends import LOCAL, map_unordered
 
             env.close()
-            # spawn: a forked child would share the parent's PyBullet and OpenMP state.
-            ctx = mp.get_context("spawn")
             init = (str(manifest), split, config, policy, str(log_path) if log_path else None, run_meta)
-            with ctx.Pool(min(workers, n), initializer=_worker_init, initargs=init) as pool:
-                for r in pool.imap_unordered(_worker_run, tasks):
-                    results.append(r)
-                    bar.update(1)
+            for r in map_unordered(_worker_run, tasks, max(1, workers), _worker_init, init, backend or LOCAL):
+                results.append(r)
+                bar.update(1)
     finally:
         bar.close()
     results.sort(key=lambda r: r["episode"])
@@ -389,6 +388,7 @@ def sweep(
     log: bool = True,
     progress: bool = True,
     episodes_per_object: int | None = None,
+    backend: Any = None,
 ) -> dict[str, Any]:
     """Evaluate once per value of one EnvConfig field; write each table and a summary.
 
@@ -408,7 +408,7 @@ def sweep(
         sub = out_dir / safe_name(f"{field}={v}")
         table, _ = evaluate(manifest, split, policy, config=cfg, episodes=episodes, workers=workers,
                             seed=seed, log_dir=sub if log else None, progress=progress,
-                            episodes_per_object=episodes_per_object)
+                            episodes_per_object=episodes_per_object, backend=backend)
         table = {**table, "sweep": {"field": field, "value": v}}
         write_table(table, sub / "table.json")
         tables.append(table)
@@ -493,7 +493,11 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes-per-object", type=int, default=None, metavar="K",
                    help="run K episodes per object, each with its own seed, and report per-object "
                    "success rates (the yaw differs between them only with --yaw-range-deg)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default: 1)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: 1; with --backend ray: the cluster's CPUs)")
+    from curate.backends import add_backend_args
+
+    add_backend_args(p)
     p.add_argument("--seed", type=int, default=0, help="run seed (default: 0)")
     p.add_argument("--log-dir", default=None, help="MCAP log folder (default: logs/<manifest>-<policy>-<split>-s<seed>)")
     p.add_argument("--no-log", dest="log", action="store_false", help="do not write MCAP logs")
@@ -530,7 +534,10 @@ def run_eval(args: argparse.Namespace) -> int:
     # Each policy drives its own gripper unless --gripper says otherwise.
     configs = {pol: dataclass_from_args(cls, args, gripper=args.gripper or get_policy(pol).gripper)
                for pol in policies}
-    workers = args.workers
+    from curate.backends import backend_from_args
+
+    backend = backend_from_args(args)
+    workers = args.workers or (backend.workers(None) if backend.is_ray else 1)
     mname = Path(args.manifest).name.split(".")[0]
     name = run_name(policies[0] if len(policies) == 1 else "+".join(policies), args.split, args.seed,
                     manifest=mname)
@@ -538,7 +545,8 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.sweep:
         out_dir = Path(args.out).with_suffix("") if args.out else log_dir
         kw = dict(out_dir=out_dir, episodes=args.episodes, workers=workers, seed=args.seed,
-                  log=args.log, progress=args.progress, episodes_per_object=args.episodes_per_object)
+                  log=args.log, progress=args.progress, episodes_per_object=args.episodes_per_object,
+                  backend=backend)
         if len(policies) == 1:
             summary = sweep(args.sweep, args.sweep_values, configs[policies[0]], args.manifest,
                             args.split, policies[0], **kw)
@@ -557,7 +565,8 @@ def run_eval(args: argparse.Namespace) -> int:
     table, _ = evaluate(args.manifest, args.split, policies[0], config=configs[policies[0]],
                         episodes=args.episodes, workers=workers, seed=args.seed,
                         log_dir=log_dir if args.log else None, progress=args.progress,
-                        log_hz=args.log_hz, episodes_per_object=args.episodes_per_object)
+                        log_hz=args.log_hz, episodes_per_object=args.episodes_per_object,
+                        backend=backend)
     out = Path(args.out) if args.out else log_dir / "table.json"
     paths = write_table(table, out)
     print(to_text(table))

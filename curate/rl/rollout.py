@@ -9,7 +9,10 @@ Seeds: each episode's env and policy seeds are in its task (the learner derives 
 the run seed, the stage and the episode number), and each worker's own seed is recorded; so
 an episode's outcome depends only on its task and the weights version it ran with.
 
-``workers=0`` runs the same code in the learner's process (tests, debugging).
+``workers=0`` runs the same code in the learner's process (tests, debugging). With a Ray
+backend (``curate train --backend ray``) each worker is a Ray actor holding a :class:`Runner`;
+the weights file, the manifest and the log folder are then read and written by path, so on a
+cluster they sit on storage every node mounts at the same path (docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -175,15 +178,22 @@ def _worker_main(spec: WorkerSpec, worker: int, worker_seed: int, tasks: Any, re
 
 
 class RolloutPool:
-    """``n`` worker processes (spawned), or the learner's own process when ``n`` is 0."""
+    """``n`` worker processes (spawned) or Ray actors, or the learner's own process when ``n``
+    is 0."""
 
-    def __init__(self, spec: WorkerSpec, n: int, worker_seeds: list[int]):
+    def __init__(self, spec: WorkerSpec, n: int, worker_seeds: list[int], backend: Any = None):
         self.spec = spec
         self.n = n
         self.in_flight = 0
+        self._ray: Any = None
         if n == 0:
             self._local = Runner(spec, 0, worker_seeds[0])
             self._done: list[EpisodeOut] = []
+            return
+        if backend is not None and backend.is_ray:
+            from curate.backends import ray_actors
+
+            self._ray = ray_actors(Runner, [(spec, i, worker_seeds[i]) for i in range(n)], backend)
             return
         import multiprocessing as mp
 
@@ -199,6 +209,8 @@ class RolloutPool:
         self.in_flight += 1
         if self.n == 0:
             self._done.append(self._local.run(task))
+        elif self._ray is not None:
+            self._ray.submit(task)
         else:
             self.tasks.put(task)
 
@@ -206,6 +218,8 @@ class RolloutPool:
         """The next finished episode (raises RuntimeError if a worker reported an error)."""
         if self.n == 0:
             out: Any = self._done.pop(0)
+        elif self._ray is not None:
+            out = self._ray_get(task_timeout=timeout)
         else:
             try:
                 out = self.results.get(timeout=timeout)
@@ -217,9 +231,22 @@ class RolloutPool:
             raise RuntimeError(f"rollout worker failed on {out[1]}: {out[2]}")
         return out
 
+    def _ray_get(self, task_timeout: float) -> Any:
+        from curate.ray_backend import ActorError
+
+        try:
+            return self._ray.get(timeout=task_timeout)
+        except TimeoutError:
+            raise RuntimeError(f"no episode from the Ray rollout actors in {task_timeout:.0f} s") from None
+        except ActorError as e:  # reported as the process workers report it
+            return ("error", e.item, str(e))
+
     def close(self) -> None:
         if self.n == 0:
             self._local.close()
+            return
+        if self._ray is not None:
+            self._ray.close()
             return
         for _ in self.procs:
             self.tasks.put(None)

@@ -64,6 +64,12 @@ class TrainConfig:
     """Shares of --steps for stages 1, pre, 2."""
     workers: int = 2
     """Rollout worker processes (0: run episodes in the learner's process)."""
+    backend: str = "local"
+    """Where the rollout workers (and the final eval) run: local processes, or ray (Ray
+    actors; docs/cluster.md)."""
+    address: str = ""
+    """Ray cluster address with --backend ray (auto, ray://HOST:10001; '' starts a local
+    Ray instance with --workers CPUs)."""
     seed: int = 0
     """Run seed: worker, episode, object and sampler seeds derive from it."""
     resume: bool = False
@@ -160,6 +166,7 @@ class Trainer:
         if cfg.stage not in ("all", *STAGE_ORDER):
             raise CurateError(f"--stage must be one of all, 1, pre, 2, not {cfg.stage!r}")
         self.cfg = cfg
+        self.backend()  # a bad --backend fails here, before any work
         self.ablation = get_ablation(cfg.ablation)
         self.out = Path(cfg.out)
         self.manifest_path = Path(cfg.manifest).resolve()
@@ -259,6 +266,11 @@ class Trainer:
             rec["end_to_end"] = {"encoder": self.e2e_args(), "points": self.cfg.e2e_points}
         return rec
 
+    def backend(self) -> Any:
+        from curate.backends import Backend
+
+        return Backend(self.cfg.backend, self.cfg.address or None)
+
     def worker_seeds(self) -> list[int]:
         return [derive_seed(self.cfg.seed, "worker", str(i)) for i in range(max(1, self.cfg.workers))]
 
@@ -306,7 +318,7 @@ class Trainer:
                           self.sac_cfg.hidden, self.ablation.drop, str(weights),
                           str(self.out / "mcap") if self.cfg.log_share > 0 else "",
                           self.e2e_args() if self.cfg.end_to_end else None, self.cfg.e2e_points)
-        self.pool = RolloutPool(spec, self.cfg.workers, self.worker_seeds())
+        self.pool = RolloutPool(spec, self.cfg.workers, self.worker_seeds(), self.backend())
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
             if self.progress.passive_val is None and self.val_ids:
@@ -589,7 +601,8 @@ class Trainer:
         from curate.metrics import to_text, write_table
 
         table, _ = evaluate(self.manifest_path, "test", str(self.out), workers=max(1, self.cfg.workers),
-                            seed=self.cfg.seed, log_dir=None, progress=self.cfg.progress)
+                            seed=self.cfg.seed, log_dir=None, progress=self.cfg.progress,
+                            backend=self.backend())
         write_table(table, self.out / "eval-test.json")
         print(to_text(table))
         return table

@@ -1,0 +1,105 @@
+"""The Ray backend (``--backend ray``) against the local process pool: the same manifest bytes,
+the same eval table and logs, and a tiny training run on Ray rollout actors.
+
+One local Ray instance (2 CPUs) serves the whole module: starting Ray takes several seconds.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from conftest import write_primitives
+from simkit import primitive_manifest
+
+from curate.backends import Backend
+from curate.cli import main
+from curate.errors import CurateError
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A local Ray instance with 2 CPUs, shared by every test here."""
+    if ray.is_initialized():
+        ray.shutdown()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def _recipe_file(root: Path) -> Path:
+    """Four primitives and four procedural shapes: convex, so the build takes seconds."""
+    src = write_primitives(root / "src")
+    p = root / "ray.toml"
+    p.write_text(
+        'name = "ray"\nseed = 5\n'
+        f'[[sources]]\nkind = "folder"\npath = "{src}"\nunits = "m"\ndataset = "primitives"\n'
+        f'[[sources]]\nkind = "procedural"\npath = "{root / "proc"}"\ncount = 4\n'
+        "[split]\ntrain = 4\ntest = 4\n"
+    )
+    return p
+
+
+def test_ray_build_equals_local_pool(ray_cluster, tmp_path: Path, capsys):
+    recipe = _recipe_file(tmp_path)
+    outs = {}
+    for name in ("local", "ray"):
+        out = tmp_path / name / "m.manifest.json"
+        rc = main(["build", str(recipe), "--out", str(out), "--store", str(tmp_path / name / "store"),
+                   "--workers", "2", "--no-progress", "--backend", name])
+        assert rc == 0
+        outs[name] = out
+    printed = capsys.readouterr().out
+    assert printed.count("8 built, 0 cached, 0 rejected") == 2
+    assert outs["ray"].read_bytes() == outs["local"].read_bytes()
+    doc = json.loads(outs["ray"].read_bytes())
+    assert len(doc["objects"]) == 8 and not doc["rejected"]
+    # Every object of the Ray build was committed to its own store by a Ray worker.
+    assert len(list((tmp_path / "ray" / "store" / "objects").glob("*/*/result.json"))) == 8
+
+
+def test_ray_eval_table_and_logs_equal_local_pool(ray_cluster, tmp_path: Path):
+    manifest = primitive_manifest(tmp_path / "objects")
+    tables = {}
+    for name in ("local", "ray"):
+        out = tmp_path / name / "table.json"
+        rc = main(["eval", "--manifest", str(manifest), "--split", "all", "--policy", "random",
+                   "--episodes", "4", "--seed", "3", "--workers", "2", "--backend", name,
+                   "--log-dir", str(tmp_path / name / "logs"), "--out", str(out), "--no-progress"])
+        assert rc == 0
+        tables[name] = out
+    assert tables["ray"].read_bytes() == tables["local"].read_bytes()
+    assert json.loads(tables["ray"].read_bytes())["overall"]["n"] == 4
+    logs = sorted(p.name for p in (tmp_path / "local" / "logs").glob("*.mcap"))
+    assert len(logs) == 4 and logs == sorted(p.name for p in (tmp_path / "ray" / "logs").glob("*.mcap"))
+    for n in logs:
+        assert (tmp_path / "ray" / "logs" / n).read_bytes() == (tmp_path / "local" / "logs" / n).read_bytes()
+
+
+def test_ray_train_rollout_actors(ray_cluster, tmp_path: Path):
+    from curate.rl.sac import SACConfig
+    from curate.rl.train import TrainConfig, Trainer
+
+    manifest = primitive_manifest(tmp_path / "objects")
+    cfg = TrainConfig(manifest=str(manifest), out=str(tmp_path / "run"), steps=12, workers=2,
+                      backend="ray", warm_start="none", val_split="", final_eval=False,
+                      progress=False, learning_starts=4, utd=1.0, self_buffer=500, pre_buffer=50,
+                      log_share=0.0, split="all", checkpoint_s=1e9, tensorboard=False)
+    report = Trainer(cfg, SACConfig(batch_size=8, hidden=32)).run()
+    p = report["progress"]
+    assert sum(p["stage_steps"].values()) >= 12 and p["updates"] > 0
+    rows = [json.loads(x) for x in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
+    # Both actors ran episodes, and picked up weights the learner published during the run.
+    assert {r["worker"] for r in rows} == {0, 1}
+    assert max(r["version"] for r in rows) >= 1
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["backend"] == "ray"
+
+
+def test_backend_choice_is_checked():
+    with pytest.raises(CurateError, match="unknown backend"):
+        Backend("dask")
+    with pytest.raises(CurateError, match="--backend ray"):
+        Backend("local", "ray://head:10001")
