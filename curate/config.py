@@ -102,7 +102,10 @@ class DecomposeConfig:
     max_hulls: int = 32
     """Most hulls an object may have; above it CoACD is re-run with this cap."""
     timeout_s: float = 180.0
-    """Wall-clock limit of one CoACD attempt; the child is killed past it."""
+    """CPU-time limit of one CoACD attempt, in CPU seconds of its child process (killed past
+    it); all attempts of one object together get twice this. CPU time, not wall-clock time,
+    so a loaded machine does not cut an attempt short and change a fresh build's bytes. A
+    child that stops using CPU (a deadlock) is killed after ten times this in wall-clock time."""
     preprocess_resolution: int = 30
     """CoACD remesh resolution; 30 is 4-5x faster than the default 50 at 0.9-1.5 mm p95 error."""
     resolution: int = 1000
@@ -120,6 +123,30 @@ class DecomposeConfig:
     max_hull_vertices: int = 128
     """Hulls with more vertices are thinned to this many (farthest-point, extremes kept): ray
     tests and contacts cost grow with hull vertices (a 3,600-vertex hull made rays 20x dearer)."""
+
+
+@dataclass
+class LimitsConfig:
+    """``[limits]``: resource caps per object, so one bad or huge file cannot stall or sink a build.
+
+    A cap that is not hit changes nothing. ``object_timeout_s`` and ``max_memory_mb`` depend on
+    the machine, so an object rejected by them is not stored: the next build tries it again.
+    ``max_faces`` depends only on the file, so its rejection is stored like any other (its value
+    is part of the store key when it differs from the default).
+    """
+
+    max_faces: int = 5_000_000
+    """Meshes with more faces than this are rejected at load, before any processing (0 = no
+    cap). Binary STL and PLY headers are checked before the file is parsed. Distinct from
+    ``[repair] max_faces``, which decimates meshes that are merely large."""
+    object_timeout_s: float = 3600.0
+    """Wall-clock limit of one object in its worker process, all stages together (0 = none);
+    past it the object is rejected at the stage that was running. Checked between Python
+    operations: a native call in progress finishes first (CoACD has its own CPU limit)."""
+    max_memory_mb: int = 16384
+    """Address-space limit (``RLIMIT_AS``) of the worker process while it builds one object,
+    and of each CoACD child, in MiB (0 = none); an allocation past it rejects the object.
+    Includes the ~1.5 GiB the libraries map before any mesh is read."""
 
 
 @dataclass
@@ -226,6 +253,7 @@ class Recipe:
     normalize: NormalizeConfig = field(default_factory=NormalizeConfig)
     repair: RepairConfig = field(default_factory=RepairConfig)
     decompose: DecomposeConfig = field(default_factory=DecomposeConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
     pointcloud: PointcloudConfig = field(default_factory=PointcloudConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     split: SplitConfig = field(default_factory=SplitConfig)
@@ -246,6 +274,7 @@ _SECTIONS: dict[str, type] = {
     "normalize": NormalizeConfig,
     "repair": RepairConfig,
     "decompose": DecomposeConfig,
+    "limits": LimitsConfig,
     "pointcloud": PointcloudConfig,
     "verify": VerifyConfig,
     "split": SplitConfig,
@@ -325,10 +354,15 @@ def stage_params(recipe: Recipe) -> dict[str, Any]:
     Split, challenge and dedup settings act on the whole set, not on one object, so they are
     left out: changing them re-tags without re-building.
     """
-    return {
+    params = {
         "normalize": dataclasses.asdict(recipe.normalize),
         "repair": dataclasses.asdict(recipe.repair),
         "decompose": dataclasses.asdict(recipe.decompose),
         "pointcloud": dataclasses.asdict(recipe.pointcloud),
         "verify": dataclasses.asdict(recipe.verify),
     }
+    # Only the face cap decides an object's outcome from its file alone; the time and memory
+    # caps are never stored. Left out at its default, so keys made before it existed hold.
+    if recipe.limits.max_faces != LimitsConfig.max_faces:
+        params["limits"] = {"max_faces": recipe.limits.max_faces}
+    return params

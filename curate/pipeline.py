@@ -28,7 +28,7 @@ STAGES = ("load", "repair", "orient", "scale", "inertia", "collision", "write", 
 
 # Keys whose values are wall-clock timings: kept in the store result for the build summary, but
 # never in the manifest, whose bytes must not depend on how busy the machine was.
-TIMING_KEYS = {"seconds", "times", "elapsed_s"}
+TIMING_KEYS = {"seconds", "times", "elapsed_s", "cpu_seconds"}
 
 
 def strip_timings(x: Any) -> Any:
@@ -130,12 +130,15 @@ def source_hashes(record: SourceRecord) -> list[dict[str, str]]:
     Raises:
         StageError: a file cannot be read (stage "load").
     """
+    from curate.sources.roots import guard
+
     out = []
-    for p in (record.path, *sorted(record.files)):
-        try:
-            out.append({"path": str(p), "sha256": sha256_file(p)})
-        except OSError as e:
-            raise StageError("load", f"{p}: cannot read ({e.strerror})") from e
+    with guard(record.roots):
+        for p in (record.path, *sorted(record.files)):
+            try:
+                out.append({"path": str(p), "sha256": sha256_file(p)})
+            except OSError as e:
+                raise StageError("load", f"{p}: cannot read ({e.strerror or e})") from e
     return out
 
 
@@ -166,6 +169,7 @@ def run_stages(
     """Run every stage for ``record``, writing files into ``outdir``. Returns the result dict."""
     import numpy as np
 
+    from curate.caps import ObjectTimeout, child_memory_limit
     from curate.mesh.decompose import decompose
     from curate.mesh.descriptors import geometric_descriptors
     from curate.mesh.inertia import mass_properties
@@ -175,6 +179,7 @@ def run_stages(
     from curate.mesh.repair import repair_mesh
     from curate.mesh.urdf import write_obj, write_urdf
     from curate.mesh.verify import verify_object
+    from curate.sources.roots import guard
 
     times: dict[str, float] = {}
     norm = recipe.normalize
@@ -189,7 +194,11 @@ def run_stages(
 
     try:
         t = enter("load")
-        mesh, load_info = load_mesh(record.path, unit_scale=record.unit_scale, up_axis=record.up_axis)
+        # The load stage opens more than the main file (glTF buffers, OBJ materials): none of
+        # it may lie outside the record's source roots.
+        with guard(record.roots):
+            mesh, load_info = load_mesh(record.path, unit_scale=record.unit_scale, up_axis=record.up_axis,
+                                        max_faces=recipe.limits.max_faces)
         times["load"] = time.perf_counter() - t
 
         t = enter("repair")
@@ -219,6 +228,7 @@ def run_stages(
         hulls, cstats = decompose(
             mesh, recipe.decompose, seed=derive_seed(recipe.seed, "coacd", record.id),
             source_rotation=np.asarray(pose_info["rotation"]),
+            memory_bytes=child_memory_limit(recipe.limits),
         )
         flags += [f for f in cstats.get("flags", []) if f not in flags]
         hulls, clipped = clip_hulls_to_bounds(hulls, mesh.bounds)
@@ -277,6 +287,13 @@ def run_stages(
         times["verify"] = time.perf_counter() - t
     except StageError as e:
         return {"status": "rejected", "stage": e.stage, "reason": e.reason, "times": times}
+    except ObjectTimeout:
+        cap = recipe.limits.object_timeout_s
+        return _cap_rejection(stage, f"{record.path}: over the time cap ([limits] object_timeout_s = {cap:g} s)", times)
+    except MemoryError:
+        cap = recipe.limits.max_memory_mb
+        return _cap_rejection(stage, f"{record.path}: out of memory (the cap is [limits] max_memory_mb = {cap} MiB"
+                                     " over the worker's size)", times)
     except Exception as e:  # noqa: BLE001 - one object's bug must never stop the build
         tb = traceback.format_exc(limit=4)
         return {
@@ -325,6 +342,11 @@ def run_stages(
     return {"status": "ok", "entry": entry, "times": times}
 
 
+def _cap_rejection(stage: str, reason: str, times: dict[str, float]) -> dict[str, Any]:
+    # "transient": a time or memory cap depends on the machine, so the result is not stored.
+    return {"status": "rejected", "stage": stage, "reason": reason, "times": times, "transient": True}
+
+
 def process_record(
     record: SourceRecord,
     recipe: Recipe,
@@ -336,6 +358,8 @@ def process_record(
 
     The result is committed to the store atomically, rejections included, so a rebuild does not
     retry a mesh that is known to be bad (change the mesh or a parameter and the key changes).
+    The stages run under the ``[limits]`` time and memory caps (:mod:`curate.caps`); a
+    rejection by one of those depends on the machine and is not stored.
     """
     if key is None:
         try:
@@ -350,7 +374,15 @@ def process_record(
         if cached is not None:
             return cached, True
         with store.staging(key) as tmp:
-            result = run_stages(record, recipe, tmp, report=report)
+            from curate.caps import ObjectTimeout, object_caps
+
+            try:
+                with object_caps(recipe.limits):
+                    result = run_stages(record, recipe, tmp, report=report)
+            except ObjectTimeout:  # fired after the stages returned, before the cap was lifted
+                result = _cap_rejection("write", f"{record.path}: over the time cap ([limits] object_timeout_s"
+                                        f" = {recipe.limits.object_timeout_s:g} s)", {})
             result["key"] = key
-            store.commit(key, tmp, result)
+            if not result.get("transient"):
+                store.commit(key, tmp, result)
     return result, False

@@ -48,7 +48,7 @@ def _l_shape() -> trimesh.Trimesh:
 
 def _strip_times(stats: dict) -> dict:
     out = {k: v for k, v in stats.items() if k != "seconds"}
-    out["attempts"] = [{k: v for k, v in a.items() if k != "seconds"} for a in stats["attempts"]]
+    out["attempts"] = [{k: v for k, v in a.items() if k not in ("seconds", "cpu_seconds")} for a in stats["attempts"]]
     return out
 
 
@@ -132,7 +132,7 @@ def test_timeout_kills_the_child(monkeypatch):
     parts, outcome = dec.run_coacd(mesh, dec.ladder(DecomposeConfig(), 0)[0].params, 1.0, "slow")
     elapsed = time.perf_counter() - t0
     assert parts is None
-    assert outcome == "timeout after 1 s"
+    assert outcome == "timeout after 1 s CPU"
     assert elapsed < 10.0
 
 
@@ -141,7 +141,7 @@ def test_every_rung_failing_falls_back_to_the_hull(monkeypatch):
     mesh = _l_shape()
     cfg = DecomposeConfig(timeout_s=0.5)
     hulls, stats = dec.decompose(mesh, cfg, seed=5, budget_s=30.0)
-    assert [a["outcome"] for a in stats["attempts"]] == ["timeout after 0.5 s"] * 5
+    assert [a["outcome"] for a in stats["attempts"]] == ["timeout after 0.5 s CPU"] * 5
     assert stats["method"] == "convex" and "hull_fallback" in stats["flags"]
     assert stats["chosen"] == "hull"
     assert len(hulls) == 1 and hulls[0].is_convex
@@ -154,7 +154,7 @@ def test_time_budget_skips_the_remaining_rungs(monkeypatch):
     hulls, stats = dec.decompose(_l_shape(), cfg, seed=5, budget_s=1.5)
     assert time.perf_counter() - t0 < 8.0
     outcomes = [a["outcome"] for a in stats["attempts"]]
-    assert outcomes[0] == "timeout after 1.5 s"
+    assert outcomes[0] == "timeout after 1.5 s CPU"
     assert all(o.startswith("skipped") for o in outcomes[1:]) and len(outcomes) == 5
     assert "hull_fallback" in stats["flags"] and len(hulls) == 1
 

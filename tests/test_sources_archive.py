@@ -108,7 +108,7 @@ def test_tar_symlink_escape_refused(tmp_path):
     with tarfile.open(arc, "w:gz") as tf:
         _tar_add(tf, "d/escape", type=tarfile.SYMTYPE, linkname="../../outside")
         _tar_add(tf, "d/escape/x.txt", b"through the link")
-    _assert_refused(arc, tmp_path, "d/escape", "leaves the extraction root")
+    _assert_refused(arc, tmp_path, "d/escape", "leaves the source root")
 
 
 def test_tar_absolute_symlink_refused(tmp_path):
@@ -174,7 +174,7 @@ def test_zip_symlink_escape_refused(tmp_path):
         zi = zipfile.ZipInfo("passwd")
         zi.external_attr = (stat.S_IFLNK | 0o777) << 16
         zf.writestr(zi, "../../../etc/passwd")
-    _assert_refused(arc, tmp_path, "passwd", "leaves the extraction root")
+    _assert_refused(arc, tmp_path, "passwd", "leaves the source root")
 
 
 def test_zip_bomb_by_ratio_refused(tmp_path):
@@ -282,7 +282,7 @@ def test_7z_symlinks(tmp_path):
     raw[28:32] = zlib.crc32(raw[32 + offset : 32 + offset + size]).to_bytes(4, "little")
     raw[8:12] = zlib.crc32(raw[12:32]).to_bytes(4, "little")
     evil.write_bytes(bytes(raw))
-    _assert_refused(evil, tmp_path, "a/soft", "leaves the extraction root")
+    _assert_refused(evil, tmp_path, "a/soft", "leaves the source root")
 
 
 def test_7z_absolute_refused(tmp_path):

@@ -11,7 +11,8 @@ Output ``.npz``: ``count`` and, per hull ``i``, ``v{i} (k, 3) float64`` and ``f{
 The output is written to a temporary name and renamed, so a half-written file never looks done.
 
 The environment variable ``CURATE_TEST_COACD_FAULT`` injects failures for tests:
-``abort@LABEL`` calls ``os.abort()`` and ``hang@LABEL`` sleeps forever when the rung's label is
+``abort@LABEL`` calls ``os.abort()``, ``hang@LABEL`` spins on the CPU forever, ``sleep@LABEL``
+sleeps forever and ``alloc@LABEL`` allocates memory until it fails, when the rung's label is
 ``LABEL`` (``*`` matches every rung). It is read only here, so it cannot change a real build
 unless someone sets it.
 """
@@ -29,6 +30,8 @@ import numpy as np
 
 FAULT_ENV = "CURATE_TEST_COACD_FAULT"
 PARENT_ENV = "CURATE_COACD_PARENT_PID"
+LIMITS_ENV = "CURATE_COACD_RLIMITS"
+"""``"CPU_SECONDS,AS_BYTES"``: resource limits the child sets on itself first (0 = none)."""
 
 _PR_SET_PDEATHSIG = 1
 
@@ -54,6 +57,20 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
+def _apply_limits() -> None:
+    """Set ``RLIMIT_CPU`` and ``RLIMIT_AS`` from ``LIMITS_ENV`` (set by the parent)."""
+    spec = os.environ.get(LIMITS_ENV)
+    if not spec:
+        return
+    import resource
+
+    cpu, _, mem = spec.partition(",")
+    if int(cpu or 0) > 0:
+        resource.setrlimit(resource.RLIMIT_CPU, (int(cpu), int(cpu) + 1))
+    if int(mem or 0) > 0:
+        resource.setrlimit(resource.RLIMIT_AS, (int(mem), int(mem)))
+
+
 def _inject_fault(label: str) -> None:
     spec = os.environ.get(FAULT_ENV, "")
     for item in filter(None, (s.strip() for s in spec.split(","))):
@@ -63,8 +80,15 @@ def _inject_fault(label: str) -> None:
         if kind == "abort":
             os.abort()
         if kind == "hang":
+            # Busy, like CoACD lost in its tree search: it is the CPU limit that stops it.
+            while True:
+                pass
+        if kind == "sleep":
+            # Idle, like a deadlock: only the parent's wall-clock backstop stops it.
             while True:
                 time.sleep(3600)
+        if kind == "alloc":
+            _hog = [bytearray(64 << 20) for _ in range(1 << 16)]  # noqa: F841 - until the cap
         if kind == "exit":
             os._exit(3)
 
@@ -74,6 +98,7 @@ def main(argv: list[str]) -> int:
         print("usage: python -m curate.mesh._coacd_worker IN.npz OUT.npz", file=sys.stderr)
         return 2
     _die_with_parent()
+    _apply_limits()
     src, dst = Path(argv[0]), Path(argv[1])
     with np.load(src, allow_pickle=False) as data:
         vertices = np.asarray(data["vertices"], dtype=np.float64)

@@ -2,7 +2,7 @@
 
 A convex mesh skips CoACD and gets its own hull. Anything else goes up a retry ladder, one
 CoACD run per rung, each in a fresh ``python -m curate.mesh._coacd_worker`` process with
-``OMP_NUM_THREADS=1`` and a wall-clock timeout, because CoACD can ``abort()`` or segfault on some
+``OMP_NUM_THREADS=1`` and a CPU-time limit, because CoACD can ``abort()`` or segfault on some
 inputs (CoACD issues #23 #63 #71). A crash or a timeout costs one rung, never the build.
 
 CoACD only cuts along axis-aligned planes, so the frame it sees matters: after the pose
@@ -22,7 +22,9 @@ passes ``source_rotation``, and the hulls are turned back. The rungs (see
    manifold check does not accept or that crash it with the remesh off.
 5. ``coarse``: remesh, a coarser concavity threshold and a shorter tree search.
 
-Each attempt gets at most ``timeout_s``, and all of them together ``budget_s``. Every hull is
+Each attempt gets at most ``timeout_s`` CPU seconds, and all of them together ``budget_s``:
+CPU time rather than wall-clock time, so a machine busy with other work does not cut an attempt
+short and change which rung wins. Every hull is
 clipped to the mesh's bounding box: a hull of the mesh's own points cannot leave it, so what
 does is remesh inflation, which would change the object's size and lift it off the ground.
 Every attempt is measured (hull count, hull volume over mesh volume, distance error both ways),
@@ -51,7 +53,7 @@ import trimesh
 
 from curate.config import DecomposeConfig
 from curate.errors import StageError
-from curate.mesh._coacd_worker import PARENT_ENV
+from curate.mesh._coacd_worker import LIMITS_ENV, PARENT_ENV
 
 WORKER_MODULE = "curate.mesh._coacd_worker"
 
@@ -85,6 +87,7 @@ def decompose(
     source_rotation: np.ndarray | None = None,
     max_p95_error_mm: float | None = None,
     budget_s: float | None = None,
+    memory_bytes: int | None = None,
 ) -> tuple[list[trimesh.Trimesh], dict]:
     """Convex decomposition of a watertight solid for collision.
 
@@ -101,8 +104,10 @@ def decompose(
             have to be accepted. Default: ``cfg.threshold`` times the largest extent, in mm
             (2.75 mm for 0.05 on a 5.5 cm object); CoACD's concavity is measured on the mesh
             scaled to [-1, 1], so this is twice its own bound.
-        budget_s: wall-clock limit of all CoACD runs together (default ``2 * cfg.timeout_s``);
-            each attempt gets at most ``cfg.timeout_s`` of what is left.
+        budget_s: CPU-time limit of all CoACD runs together, in CPU seconds of the children
+            (default ``2 * cfg.timeout_s``); each attempt gets at most ``cfg.timeout_s`` of
+            what is left. CPU time, so a loaded machine does not change which rung wins.
+        memory_bytes: address-space limit of each CoACD child (``[limits]``), or None.
 
     Returns:
         ``(hulls, stats)``: the convex hulls (each a closed convex ``trimesh.Trimesh``, in
@@ -137,7 +142,7 @@ def decompose(
         stats["chosen"] = "convex"
         return [hull], stats
 
-    job = _Job(mesh, source_rotation, cfg, seed, limit_mm, budget_s)
+    job = _Job(mesh, source_rotation, cfg, seed, limit_mm, budget_s, memory_bytes)
     candidates: list[_Candidate] = []
     chosen: _Candidate | None = None
     for rung in ladder(cfg, seed, source_frame=source_rotation is not None):
@@ -214,21 +219,60 @@ def ladder(cfg: DecomposeConfig, seed: int, source_frame: bool = True) -> list[R
 
 
 def run_coacd(
-    mesh: trimesh.Trimesh, params: dict[str, Any], timeout_s: float, label: str = "run"
+    mesh: trimesh.Trimesh,
+    params: dict[str, Any],
+    timeout_s: float,
+    label: str = "run",
+    *,
+    memory_bytes: int | None = None,
+    wall_timeout_s: float | None = None,
 ) -> tuple[list[tuple[np.ndarray, np.ndarray]] | None, str]:
     """One CoACD run in a child process.
 
     Args:
         mesh: the input solid.
         params: keyword arguments of ``coacd.run_coacd``.
-        timeout_s: wall-clock limit; the child's process group is killed past it.
+        timeout_s: CPU-time limit of the child, in CPU seconds; it is killed past it.
         label: rung name, passed to the child (the test fault hook keys on it).
+        memory_bytes: address-space limit (``RLIMIT_AS``) of the child, or None.
+        wall_timeout_s: wall-clock backstop for a child that stops using CPU (default
+            ``WALL_FACTOR`` times ``timeout_s``).
 
     Returns:
         ``(parts, outcome)``: ``parts`` is a list of ``(vertices (k, 3) float64,
         faces (j, 3) int64)`` or None when the run failed, and ``outcome`` is ``"ok"`` or
-        why it failed (``"crashed (SIGABRT)"``, ``"timeout after 180 s"``, ...).
+        why it failed (``"crashed (SIGABRT)"``, ``"timeout after 180 s CPU"``, ...).
     """
+    parts, outcome, _ = run_coacd_measured(mesh, params, timeout_s, label, memory_bytes=memory_bytes,
+                                           wall_timeout_s=wall_timeout_s)
+    return parts, outcome
+
+
+WALL_FACTOR = 10.0
+"""A child is killed after this many times its CPU limit in wall-clock time even if it never
+used the CPU (a deadlock); on a machine this much oversubscribed the limit is wall-clock again."""
+
+_POLL_S = 0.05
+
+
+def run_coacd_measured(
+    mesh: trimesh.Trimesh,
+    params: dict[str, Any],
+    timeout_s: float,
+    label: str = "run",
+    *,
+    memory_bytes: int | None = None,
+    wall_timeout_s: float | None = None,
+) -> tuple[list[tuple[np.ndarray, np.ndarray]] | None, str, float]:
+    """:func:`run_coacd`, also returning the CPU seconds the child used.
+
+    The CPU limit is what makes a build's bytes independent of how loaded the machine is:
+    CoACD needs about the same CPU time for the same input however many other processes
+    share the cores, while its wall-clock time grows with them. The parent reads the child's
+    CPU time from ``/proc`` every 50 ms; ``RLIMIT_CPU`` (a whole second above the limit) is
+    the backstop where ``/proc`` is missing.
+    """
+    wall = float(wall_timeout_s) if wall_timeout_s is not None else WALL_FACTOR * float(timeout_s) + 5.0
     with tempfile.TemporaryDirectory(prefix="curate-coacd-") as tmp:
         src = Path(tmp) / "in.npz"
         dst = Path(tmp) / "out.npz"
@@ -242,6 +286,7 @@ def run_coacd(
                 label=np.array(label),
             )
         env = _child_env()
+        env[LIMITS_ENV] = _limits_env(timeout_s, memory_bytes)
         with open(log, "wb") as err:
             proc = subprocess.Popen(
                 [sys.executable, "-m", WORKER_MODULE, str(src), str(dst)],
@@ -253,30 +298,75 @@ def run_coacd(
                 start_new_session=True,
             )
             try:
-                rc = proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                _kill(proc)
-                return None, f"timeout after {round(timeout_s, 1):g} s"
+                rc, cpu, why = _wait_cpu(proc, float(timeout_s), wall)
             except BaseException:
                 _kill(proc)
                 raise
+        if why:
+            return None, why, cpu
         if rc != 0:
             if rc < 0:
                 try:
                     name = signal.Signals(-rc).name
                 except ValueError:
                     name = f"signal {-rc}"
+                if -rc == signal.SIGXCPU:
+                    return None, f"timeout after {round(timeout_s, 1):g} s CPU", cpu
                 why = f"crashed ({name})"
             else:
                 why = f"exit code {rc}"
             tail = _tail(log)
-            return None, f"{why}: {tail}" if tail else why
+            if "MemoryError" in tail or "bad_alloc" in tail:
+                why = f"out of memory (address space capped at {(memory_bytes or 0) >> 20} MiB), {why}"
+            return None, f"{why}: {tail}" if tail else why, cpu
         if not dst.exists():
-            return None, "no output written"
+            return None, "no output written", cpu
         with np.load(dst, allow_pickle=False) as data:
             count = int(data["count"])
             parts = [(np.array(data[f"v{i}"]), np.array(data[f"f{i}"])) for i in range(count)]
-        return parts, "ok"
+        return parts, "ok", cpu
+
+
+def _limits_env(cpu_s: float, memory_bytes: int | None) -> str:
+    """The ``LIMITS_ENV`` value: ``RLIMIT_CPU`` a second above the limit (the backstop where
+    the parent cannot read /proc) and the ``RLIMIT_AS`` bytes (0 = none)."""
+    import math
+
+    return f"{int(math.ceil(cpu_s)) + 1},{int(memory_bytes or 0)}"
+
+
+def _child_cpu(pid: int) -> float | None:
+    """CPU seconds (user + system) a live child has used, from /proc (None where missing)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _wait_cpu(proc: subprocess.Popen, cpu_s: float, wall_s: float) -> tuple[int | None, float, str]:
+    """Wait for ``proc``; kill it past ``cpu_s`` CPU seconds or ``wall_s`` wall seconds.
+
+    Returns (return code, CPU seconds used, "" or why it was killed).
+    """
+    t0 = time.monotonic()
+    cpu = 0.0
+    while True:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+        if pid:
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            return proc.returncode, usage.ru_utime + usage.ru_stime, ""
+        used = _child_cpu(proc.pid)
+        if used is not None:
+            cpu = used
+        if cpu > cpu_s:
+            _kill(proc)
+            return None, cpu, f"timeout after {round(cpu_s, 1):g} s CPU"
+        if time.monotonic() - t0 > wall_s:
+            _kill(proc)
+            return None, cpu, f"timeout after {round(wall_s, 1):g} s wall clock (the child used {cpu:.1f} s CPU)"
+        time.sleep(_POLL_S)
 
 
 def measure_error(
@@ -377,14 +467,16 @@ class _Job:
         seed: int,
         limit_mm: float,
         budget_s: float | None,
+        memory_bytes: int | None = None,
     ):
         self.mesh = mesh
         self.cfg = cfg
         self.seed = seed
         self.limit_mm = limit_mm
         self.attempts: list[dict[str, Any]] = []
-        budget = 2.0 * float(cfg.timeout_s) if budget_s is None else float(budget_s)
-        self.deadline = time.perf_counter() + budget
+        self.budget = 2.0 * float(cfg.timeout_s) if budget_s is None else float(budget_s)
+        self.cpu_used = 0.0
+        self.memory_bytes = memory_bytes
         self.back: np.ndarray | None = None
         verts = np.asarray(mesh.vertices, dtype=np.float64)
         self.rotated = False
@@ -416,14 +508,17 @@ class _Job:
         label, params = rung.label, rung.params
         t0 = time.perf_counter()
         record: dict[str, Any] = {"label": label, "params": dict(params), "rounding": rung.rounding}
-        left = self.deadline - t0
+        left = self.budget - self.cpu_used
         if left < 1.0:
-            record.update(outcome="skipped: the decomposition time budget is spent", seconds=0.0)
+            record.update(outcome="skipped: the decomposition CPU-time budget is spent", seconds=0.0)
             self.attempts.append(record)
             return None
         timeout = min(float(self.cfg.timeout_s), left)
-        parts, outcome = run_coacd(self.work(rung.rounding), params, timeout, label=label)
+        parts, outcome, cpu = run_coacd_measured(self.work(rung.rounding), params, timeout, label=label,
+                                                 memory_bytes=self.memory_bytes)
+        self.cpu_used += cpu
         record["outcome"] = outcome
+        record["cpu_seconds"] = cpu
         cand = None
         if parts is not None:
             hulls, dropped = self._hulls(parts)

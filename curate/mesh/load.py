@@ -113,6 +113,12 @@ def _read_trimesh(path: Path, file_type: str) -> tuple[np.ndarray, np.ndarray, i
     try:
         loaded = trimesh.load(str(path), file_type=file_type, process=False, **kwargs)
     except Exception as e:  # trimesh raises many types for bad files; all mean unreadable
+        from curate.sources.roots import REASON, RootEscape
+
+        # A referenced file (glTF buffer, texture) outside the roots: refused by the pipeline's
+        # guard, or by trimesh's own resolver for a `..` name.
+        if isinstance(e, RootEscape) or "escapes resolver root" in str(e):
+            raise _fail(path, f"a file it references {REASON} ({type(e).__name__}: {e})") from e
         raise _fail(path, f"cannot read {file_type} ({type(e).__name__}: {e})") from e
 
     if isinstance(loaded, trimesh.Trimesh):
@@ -147,8 +153,32 @@ def _read_trimesh(path: Path, file_type: str) -> tuple[np.ndarray, np.ndarray, i
     return np.concatenate(vertices), np.concatenate(faces), len(faces)
 
 
+def declared_faces(path: Path) -> int | None:
+    """The face count a binary STL or a PLY header declares, read before any parsing (None for
+    other formats or when the header does not say)."""
+    suffix = path.suffix.lower()
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return None
+    if suffix == ".stl" and len(head) >= 84 and not head.lstrip().lower().startswith(b"solid"):
+        return int(np.frombuffer(head[80:84], dtype="<u4")[0])
+    if suffix == ".ply" and head.startswith(b"ply"):
+        import re
+
+        m = re.search(rb"^element\s+face\s+(\d+)", head, re.M)
+        return int(m.group(1)) if m else None
+    return None
+
+
+def _face_cap(path: Path, n: int, max_faces: int) -> None:
+    if max_faces > 0 and n > max_faces:
+        raise _fail(path, f"{n} faces is over the face cap ([limits] max_faces = {max_faces})")
+
+
 def load_mesh(
-    path: Path, unit_scale: float = 1.0, up_axis: str = "z"
+    path: Path, unit_scale: float = 1.0, up_axis: str = "z", max_faces: int = 0
 ) -> tuple[trimesh.Trimesh, dict]:
     """Read a mesh file into one triangle mesh in metres with z up.
 
@@ -157,6 +187,8 @@ def load_mesh(
             (``vertices`` and ``facets`` or ``faces``) or VRML ``.wrl``.
         unit_scale: metres per file unit (0.001 for a millimetre file).
         up_axis: ``"z"``, or ``"y"`` to turn a y-up file to z-up (+90 degrees about X).
+        max_faces: reject a mesh with more faces than this (0 = no cap); a binary STL or PLY
+            header that declares more is rejected before the file is parsed.
 
     Returns:
         (mesh, info): the mesh with ``vertices (n, 3) float64`` in metres and no visuals, not
@@ -181,6 +213,9 @@ def load_mesh(
         raise _fail(path, "file is empty (0 bytes)")
 
     suffix = path.suffix.lower()
+    declared = declared_faces(path) if max_faces > 0 else None
+    if declared is not None:
+        _face_cap(path, declared, max_faces)
     if suffix == ".npz":
         fmt = "npz"
         vertices, faces, n_geom = _read_npz(path)
@@ -206,6 +241,7 @@ def load_mesh(
 
     if len(faces) == 0 or len(vertices) == 0:
         raise _fail(path, "no faces")
+    _face_cap(path, len(faces), max_faces)
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise _fail(
             path, f"face index out of range (0..{len(vertices) - 1}): file truncated or corrupt"

@@ -8,7 +8,9 @@ manifest) sees only records; no stage ever looks at a dataset's layout.
 from __future__ import annotations
 
 import abc
+import dataclasses
 import fnmatch
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +56,10 @@ class SourceRecord:
         rel_path: path relative to the source root, used by include/exclude globs.
         scale: metres per file unit when the source states a factor rather than a unit name
             (pybullet_data URDFs scale their OBJs by e.g. 0.015); overrides ``units``.
+        roots: the folders this record's files must stay inside (the source root, the
+            archive extraction cache), set by :meth:`Ingestor.records`; the pipeline refuses
+            any open outside them while it reads the sources (:mod:`curate.sources.roots`).
+            Empty for a record made by hand, which turns that guard off.
     """
 
     id: str
@@ -68,6 +74,7 @@ class SourceRecord:
     metadata: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
     rel_path: str = ""
     scale: float | None = None
+    roots: tuple[Path, ...] = field(default=(), compare=False)
 
     @property
     def unit_scale(self) -> float:
@@ -106,6 +113,9 @@ class Ingestor(abc.ABC):
     HOMEPAGE: ClassVar[str] = ""
     OPTIONS: ClassVar[dict[str, str]] = {}
     """Recipe options this ingestor accepts, name -> description."""
+    PATH_OPTIONS: ClassVar[tuple[str, ...]] = ()
+    """Options that name a file or folder outside the dataset (a metadata folder, a taxonomy
+    file): the user named them, so they are roots too (relative ones are taken from the root)."""
 
     def __init__(self, root: Path | None, options: dict[str, Any] | None = None):
         self.root = root
@@ -165,15 +175,39 @@ class Ingestor(abc.ABC):
                 continue
             yield p, name, out
 
+    def allowed_roots(self) -> list[Path]:
+        """The folders every file of this source must resolve inside: the root and, for
+        ingestors that read archives, the extraction cache. Subclasses with a default root
+        (pybullet, procedural) add it."""
+        out = [self.root] if self.root is not None else []
+        if "extract_dir" in self.OPTIONS:
+            from curate.sources.safe_archive import default_cache_dir
+
+            cache = self.options.get("extract_dir")
+            out.append(Path(cache).expanduser() if cache else default_cache_dir())
+        for name in self.PATH_OPTIONS:
+            if self.options.get(name):
+                q = Path(str(self.options[name])).expanduser()
+                out.append(q if q.is_absolute() or self.root is None else self.root / q)
+        return [Path(os.path.realpath(p)) for p in out]
+
     def records(
         self, include: list[str] | None = None, exclude: list[str] | None = None, limit: int = 0
     ) -> list[SourceRecord]:
         """All records, filtered by globs on ``rel_path``, sorted by id, cut to ``limit``.
 
+        The scan runs inside :func:`curate.sources.roots.guard`, so it cannot open anything
+        outside :meth:`allowed_roots`, and a record whose mesh or referenced files resolve
+        outside them is skipped with the reason "leaves the source root". Every record
+        returned carries the roots, which the pipeline guards again when it reads the files.
         Sorting makes the result independent of directory listing order, which differs
         between filesystems.
         """
-        recs = sorted(self.scan(), key=lambda r: r.id)
+        from curate.sources.roots import escape_reason, guard
+
+        roots = self.allowed_roots()
+        with guard(roots):
+            recs = sorted(self.scan(), key=lambda r: r.id)
         seen: set[str] = set()
         out = []
         for r in recs:
@@ -182,6 +216,11 @@ class Ingestor(abc.ABC):
                 continue
             if exclude and any(fnmatch.fnmatch(rel, g) for g in exclude):
                 continue
+            why = next(filter(None, (escape_reason(p, roots) for p in (r.path, *r.files))), None) if roots else None
+            if why:
+                self.skip(self.root / r.rel_path if self.root is not None and r.rel_path else r.path, why)
+                continue
+            r = dataclasses.replace(r, roots=tuple(roots))
             if r.id in seen:
                 raise ValueError(f"{self.NAME}: duplicate record id {r.id!r} ({r.path})")
             seen.add(r.id)

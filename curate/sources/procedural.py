@@ -182,7 +182,8 @@ def default_cache() -> Path:
 
 
 def _write_if_changed(path: Path, data: bytes) -> None:
-    if path.is_file() and path.read_bytes() == data:
+    # A link in the folder is replaced, never read or written through: it may lead anywhere.
+    if path.is_file() and not path.is_symlink() and path.read_bytes() == data:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -224,6 +225,9 @@ class ProceduralIngestor(Ingestor):
             return self.root
         key = hashlib.sha256(json.dumps(self.params(), sort_keys=True).encode()).hexdigest()[:16]
         return default_cache() / key
+
+    def allowed_roots(self) -> list[Path]:
+        return [self.folder().resolve()]
 
     def scan(self) -> Iterator[SourceRecord]:
         p = self.params()

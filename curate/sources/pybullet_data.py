@@ -72,6 +72,9 @@ class PybulletDataIngestor(Ingestor):
         "random": "include random_urdfs/NNN/NNN.obj; default true",
     }
 
+    def allowed_roots(self) -> list[Path]:
+        return [(self.root or default_root()).resolve()]
+
     def scan(self) -> Iterator[SourceRecord]:
         root = self.root or default_root()
         rdir = root / "random_urdfs"

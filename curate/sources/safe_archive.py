@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from curate.errors import ArchiveError
+from curate.sources.roots import REASON
 from curate.store import sha256_file
 
 ARCHIVE_SUFFIXES = (".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tar.xz", ".txz", ".tar", ".zip", ".7z")
@@ -130,10 +131,10 @@ def safe_name(archive: Path, raw: str) -> str:
         raise _err(archive, raw, "name contains a NUL byte")
     name = raw.replace("\\", "/")
     if name.startswith("/") or _DRIVE.match(name):
-        raise _err(archive, raw, "absolute path")
+        raise _err(archive, raw, f"absolute path {REASON}")
     parts = [p for p in name.split("/") if p not in ("", ".")]
     if any(p == ".." for p in parts):
-        raise _err(archive, raw, "path traversal ('..')")
+        raise _err(archive, raw, f"path traversal ('..') {REASON}")
     return "/".join(parts)
 
 
@@ -143,11 +144,11 @@ def _check_link(archive: Path, m: Member) -> None:
     if not target:
         raise _err(archive, m.name, f"{m.kind} without a target")
     if target.startswith("/") or _DRIVE.match(target):
-        raise _err(archive, m.name, f"{m.kind} to an absolute path {m.target!r}")
+        raise _err(archive, m.name, f"{m.kind} to an absolute path {m.target!r} {REASON}")
     base = posixpath.dirname(m.name) if m.kind == "symlink" else ""
     joined = posixpath.normpath(posixpath.join(base, target))
     if joined == ".." or joined.startswith("../"):
-        raise _err(archive, m.name, f"{m.kind} target {m.target!r} leaves the extraction root")
+        raise _err(archive, m.name, f"{m.kind} target {m.target!r} {REASON} (the extraction folder)")
 
 
 def _tar_members(archive: Path, tf: tarfile.TarFile) -> Iterator[Member]:
@@ -290,7 +291,7 @@ def _prepare(archive: Path, root: Path, name: str) -> Path:
     root_real = os.path.realpath(root)
     parent_real = os.path.realpath(out.parent)
     if not _inside(root_real, parent_real):
-        raise _err(archive, name, "would be written through a link outside the root")
+        raise _err(archive, name, f"would be written through a link: {REASON}")
     out.parent.mkdir(parents=True, exist_ok=True)
     if os.path.islink(out):
         raise _err(archive, name, "would overwrite a link")
@@ -317,7 +318,7 @@ def _symlink(archive: Path, root: Path, name: str, target: str) -> None:
     root_real = os.path.realpath(root)
     resolved = os.path.realpath(os.path.join(os.path.realpath(out.parent), target))
     if target.startswith("/") or not _inside(root_real, resolved):
-        raise _err(archive, name, f"symlink target {target!r} leaves the extraction root")
+        raise _err(archive, name, f"symlink target {target!r} {REASON} (the extraction folder)")
     os.symlink(target, out)
 
 
@@ -328,7 +329,7 @@ def _extract_into(archive: Path, kind: str, members: list[Member], root: Path) -
         if m.kind == "dir":
             d = root / m.name
             if not _inside(os.path.realpath(root), os.path.realpath(d.parent)):
-                raise _err(archive, m.name, "would be written through a link outside the root")
+                raise _err(archive, m.name, f"would be written through a link: {REASON}")
             d.mkdir(parents=True, exist_ok=True)
     if kind == "tar":
         with tarfile.open(archive, "r:*") as tf:

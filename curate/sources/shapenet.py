@@ -68,6 +68,8 @@ class ShapeNetIngestor(Ingestor):
         "taxonomy": "path of taxonomy.json (default <root>/taxonomy.json)",
     }
 
+    PATH_OPTIONS = ("taxonomy",)
+
     def scan(self) -> Iterator[SourceRecord]:
         root = self.root
         if root is None or not root.is_dir():

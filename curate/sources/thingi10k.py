@@ -217,6 +217,8 @@ class Thingi10KIngestor(Ingestor):
         "require_metadata": "skip files without a metadata row (default true when any filter is set)",
     }
 
+    PATH_OPTIONS = ("metadata",)
+
     def _base(self) -> Path:
         root = self.root
         if root is None or not root.is_dir():
