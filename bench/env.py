@@ -1,13 +1,20 @@
-"""Environment benchmark: prints, from one run, the figures issue #5 asks for.
+"""Environment benchmark: prints, from one run, the figures issues #5 and #11 ask for.
 
     .venv/bin/python bench/env.py [--manifest M --split all] [--episodes 8] [--policies passive random]
+                                  [--engines pybullet mujoco]
 
-- env step cost over raw PyBullet stepping of the same scene, as a ratio: the time in
-  ``env.step`` over the time spent inside ``stepSimulation`` during those same steps;
+Per engine (PyBullet first, as before #11; then MuJoCo):
+
+- env step cost over raw engine stepping of the same scene, as a ratio: the time in
+  ``env.step`` over the time spent inside the engine's step (``stepSimulation`` or
+  ``mj_step``) during those same steps;
 - episodes per minute per core (one process, no logging);
 - MCAP logging overhead, as a ratio of episode wall time with logs over without;
 - the cost of the 32-ray interaction features (one ``rayTestBatch`` plus frames), per call and
   as a share of one control step; and the cost of the generalized Q1 at lift.
+
+Then, with both engines, MuJoCo against PyBullet on the same episodes (policies, objects,
+seeds): engine time per simulated second, env time per episode, episodes per minute per core.
 
 Without ``--manifest`` it makes the test objects of ``tests/simkit.py`` (a box and a cylinder)
 in a temporary folder. Times are wall-clock on a shared machine: compare ratios, not seconds.
@@ -33,23 +40,21 @@ from curate.eval import episode_seed, run_episode  # noqa: E402
 
 # The logged runs write what `curate eval` writes by default: control steps plus /motion.
 LOG_HZ = 20.0
-from curate.sim import scene as sc  # noqa: E402
 from curate.sim.env import EnvConfig, PinPressionEnv  # noqa: E402
 from curate.sim.features import cast_rays, pin_features, pin_geometry  # noqa: E402
 
 
 def timed_episodes(env, policies, ids, n, log_dir=None):
-    """Wall seconds per episode; seconds in env.step; seconds inside PyBullet's stepSimulation
-    during those env steps; and how many physics steps they ran."""
-    import pybullet
-
+    """Wall seconds per episode; seconds in env.step; seconds inside the engine's step
+    (stepSimulation or mj_step) during those env steps; and how many physics steps they ran."""
     from curate.episodes.writer import EpisodeWriter
 
     walls, step_s, phys = [], 0.0, 0
     sim_s = 0.0
     dt = 1.0 / env.config.physics_hz
     orig_step = env.step
-    orig_sim = pybullet.stepSimulation
+    engine = env._engine
+    orig_sim = engine.step
 
     def sim(*a, **kw):
         nonlocal sim_s
@@ -68,7 +73,7 @@ def timed_episodes(env, policies, ids, n, log_dir=None):
         return out
 
     env.step = step
-    pybullet.stepSimulation = sim
+    engine.step = sim
     try:
         for k in range(n):
             pol = policies[k % len(policies)]
@@ -83,22 +88,20 @@ def timed_episodes(env, policies, ids, n, log_dir=None):
             walls.append(time.perf_counter() - t0)
     finally:
         env.step = orig_step
-        pybullet.stepSimulation = orig_sim
+        engine.step = orig_sim
     return walls, step_s, phys, sim_s
 
 
 def raw_stepping(env, ids, n_steps):
-    """Seconds per raw ``stepSimulation`` on the env's own scene with every pin pressing in."""
-    import pybullet as p
-
+    """Seconds per raw engine step on the env's own scene with every pin pressing in."""
     per = []
     for oid in ids:
         env.reset(seed=0, options={"object": oid})
-        s = env._scene
-        sc.set_drive_targets(s, np.full(len(s.drive_joints), env.gripper_spec.travel_m))
+        e = env._engine
+        e.set_drive_targets(np.full(e.n_drives, env.gripper_spec.travel_m))
         t0 = time.perf_counter()
         for _ in range(n_steps):
-            p.stepSimulation(physicsClientId=s.client)
+            e.step()
         per.append((time.perf_counter() - t0) / n_steps)
     return float(np.mean(per))
 
@@ -109,9 +112,9 @@ def feature_costs(env, ids, reps):
     ray, feat, q1 = [], [], []
     for oid in ids:
         env.reset(seed=0, options={"object": oid})
-        s = env._scene
-        sc.set_drive_targets(s, np.full(len(s.drive_joints), env.gripper_spec.travel_m))
-        env._advance(120, lifting=False)  # pins in contact, as at a grasp
+        s = env._engine
+        s.set_drive_targets(np.full(s.n_drives, env.gripper_spec.travel_m))
+        env._advance(env.config.physics_hz // 2, lifting=False)  # pins in contact, as at a grasp
         faces, dirs, _ = pin_geometry(s)
         t0 = time.perf_counter()
         for _ in range(reps):
@@ -121,17 +124,102 @@ def feature_costs(env, ids, reps):
         for _ in range(reps):
             pin_features(s)
         feat.append((time.perf_counter() - t0) / reps)
-        cts = sc.contacts(s)
+        cts = s.contacts()
         if cts:
             pts = np.array([c["position"] for c in cts])
             nrm = np.array([c["normal"] for c in cts])
             dist = np.maximum([c["distance"] for c in cts], 0.0)
-            com = sc.object_com(s)
+            com = s.object_com()
             t0 = time.perf_counter()
             for _ in range(5):
                 generalized_q1(pts, nrm, dist, 0.2, com, scale=0.0275)
             q1.append(((time.perf_counter() - t0) / 5, len(cts)))
     return float(np.mean(ray)), float(np.mean(feat)), q1
+
+
+def measure(manifest, split, policies, engine, args, tmp):
+    """Every figure of one engine, on the same episodes as the other engine's."""
+    env = PinPressionEnv(manifest, split=split, config=EnvConfig(gripper=policies[0].gripper, engine=engine))
+    ids = sorted(env.object_ids)
+    # Warm caches (object features, gripper URDF) so the first timing is not penalised. The
+    # MuJoCo models of the objects are compiled on their first episode inside the timings, as
+    # in `curate eval`; their compile time is measured apart.
+    run_episode(env, policies[0], ids[0], 0, 0)
+    compile_s = compile_time(manifest, env, ids) if engine == "mujoco" else None
+    walls, step_s, phys, sim_s = timed_episodes(env, policies, ids, args.episodes)
+    walls_log, _, _, _ = timed_episodes(env, policies, ids, args.episodes, log_dir=tmp / f"logs-{engine}")
+    log_bytes = sum(f.stat().st_size for f in (tmp / f"logs-{engine}").glob("*.mcap"))
+    raw = raw_stepping(env, ids, args.raw_steps)
+    ray, feat, q1 = feature_costs(env, ids, 200)
+    env.close()
+    return {"ids": ids, "walls": walls, "step_s": step_s, "phys": phys, "sim_s": sim_s,
+            "walls_log": walls_log, "log_bytes": log_bytes, "raw": raw, "ray": ray, "feat": feat,
+            "q1": q1, "compile_s": compile_s, "hz": env.config.physics_hz, "substeps": env.config.physics_hz // env.config.control_hz}
+
+
+def compile_time(manifest, env, ids):
+    """Mean seconds to write and compile one object's MuJoCo scene (no cache)."""
+    from curate.sim.engines.mujoco import compile_model, hull_paths, scene_xml
+
+    secs = []
+    for oid in ids:
+        entry = env._by_id[oid]
+        t0 = time.perf_counter()
+        xml = scene_xml(entry, hull_paths(entry, env.manifest_path), env.gripper_spec, env.physics,
+                        env.config.drive_force(), env._engine.cfg)
+        compile_model(xml, oid)
+        secs.append(time.perf_counter() - t0)
+    return float(np.mean(secs))
+
+
+# name -> (engine step, raw stepping, ray call) labels, padded as the PyBullet lines always were.
+LABELS = {
+    "pybullet": ("  of which inside stepSimulation     ", "raw stepSimulation, all pins pressing", "32-ray rayTestBatch                  "),
+    "mujoco": ("  of which inside mj_step (+ drives) ", "raw mj_step, all pins pressing       ", "32 mj_ray calls                      "),
+}
+
+
+def report(r, engine, args):
+    env_per_phys = r["step_s"] / max(r["phys"], 1)
+    step_l, raw_l, ray_l = LABELS[engine]
+    if engine != "pybullet":
+        print(f"--- engine {engine} ({r['hz']} Hz) ---")
+    print(f"env.step                              {env_per_phys * 1e6:9.1f} us / physics step "
+          f"({r['phys']} physics steps in {r['step_s']:.2f} s)")
+    print(f"{step_l} {r['sim_s'] / max(r['phys'], 1) * 1e6:9.1f} us / physics step")
+    print(f"env step cost / raw stepping          {r['step_s'] / max(r['sim_s'], 1e-9):9.2f} x   (same steps, same scenes)")
+    print(f"{raw_l} {r['raw'] * 1e6:9.1f} us / physics step (fresh scene, no env)")
+    print(f"episode wall time, mean               {np.mean(r['walls']):9.2f} s")
+    print(f"episodes / minute / core              {60.0 / np.mean(r['walls']):9.1f}")
+    print(f"episode wall with MCAP logs, mean     {np.mean(r['walls_log']):9.2f} s "
+          f"({r['log_bytes'] / max(args.episodes, 1) / 1024:.1f} KiB per episode)")
+    print(f"MCAP logging overhead                 {np.mean(r['walls_log']) / np.mean(r['walls']):9.3f} x")
+    print(f"{ray_l} {r['ray'] * 1e6:9.1f} us / call")
+    print(f"pin features (rays + frames)          {r['feat'] * 1e6:9.1f} us / call, "
+          f"{100 * r['feat'] / (r['substeps'] * env_per_phys):.1f}% of a control step ({r['substeps']} physics steps)")
+    for sec, n in r["q1"]:
+        print(f"generalized Q1 at a grasp             {sec * 1e3:9.1f} ms ({n} contacts)")
+    if r["compile_s"] is not None:
+        print(f"MJCF scene write + compile            {r['compile_s'] * 1e3:9.1f} ms / object (once per object, cached)")
+
+
+def compare(pb, mj):
+    """MuJoCo against PyBullet on the same episodes. Per simulated second, since the two
+    engines run at their own physics rates."""
+    def per_sim_s(r, key):
+        return r[key] / max(r["phys"] / r["hz"], 1e-9)
+
+    print("--- MuJoCo against PyBullet, same episodes (policies, objects, seeds) ---")
+    print(f"engine step time per simulated second  pybullet {per_sim_s(pb, 'sim_s') * 1e3:8.1f} ms   "
+          f"mujoco {per_sim_s(mj, 'sim_s') * 1e3:8.1f} ms   mujoco / pybullet {per_sim_s(mj, 'sim_s') / per_sim_s(pb, 'sim_s'):6.2f} x")
+    print(f"env.step time per simulated second     pybullet {per_sim_s(pb, 'step_s') * 1e3:8.1f} ms   "
+          f"mujoco {per_sim_s(mj, 'step_s') * 1e3:8.1f} ms   mujoco / pybullet {per_sim_s(mj, 'step_s') / per_sim_s(pb, 'step_s'):6.2f} x")
+    print(f"engine step cost, per physics step     pybullet {pb['sim_s'] / max(pb['phys'], 1) * 1e6:8.1f} us   "
+          f"mujoco {mj['sim_s'] / max(mj['phys'], 1) * 1e6:8.1f} us   ({pb['hz']} Hz and {mj['hz']} Hz)")
+    print(f"episode wall time, mean                pybullet {np.mean(pb['walls']):8.2f} s    "
+          f"mujoco {np.mean(mj['walls']):8.2f} s    mujoco / pybullet {np.mean(mj['walls']) / np.mean(pb['walls']):6.2f} x")
+    print(f"episodes / minute / core               pybullet {60.0 / np.mean(pb['walls']):8.1f}      "
+          f"mujoco {60.0 / np.mean(mj['walls']):8.1f}")
 
 
 def main() -> int:
@@ -141,8 +229,11 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=8, help="episodes per timing (with and without logs)")
     ap.add_argument("--policies", nargs="+", default=["passive", "random"])
     ap.add_argument("--raw-steps", type=int, default=480, help="raw physics steps per object")
+    ap.add_argument("--engines", nargs="+", default=["pybullet", "mujoco"], choices=["pybullet", "mujoco"],
+                    help="engines to measure (default: both, PyBullet first)")
     args = ap.parse_args()
 
+    results = {}
     with tempfile.TemporaryDirectory(prefix="curate-bench-env-") as tmp:
         tmp = Path(tmp)
         manifest = args.manifest
@@ -152,37 +243,16 @@ def main() -> int:
 
             manifest = primitive_manifest(tmp / "objects")
         policies = [get_policy(n) for n in args.policies]
-        env = PinPressionEnv(manifest, split=args.split, config=EnvConfig(gripper=policies[0].gripper))
-        ids = sorted(env.object_ids)
-        # Warm caches (object features, gripper URDF) so the first timing is not penalised.
-        run_episode(env, policies[0], ids[0], 0, 0)
+        for engine in args.engines:
+            results[engine] = measure(manifest, args.split, policies, engine, args, tmp)
 
-        walls, step_s, phys, sim_s = timed_episodes(env, policies, ids, args.episodes)
-        walls_log, _, _, _ = timed_episodes(env, policies, ids, args.episodes, log_dir=tmp / "logs")
-        log_bytes = sum(f.stat().st_size for f in (tmp / "logs").glob("*.mcap"))
-        raw = raw_stepping(env, ids, args.raw_steps)
-        ray, feat, q1 = feature_costs(env, ids, 200)
-        env.close()
-
-    env_per_phys = step_s / max(phys, 1)
-    substeps = env.config.physics_hz // env.config.control_hz
+    ids = next(iter(results.values()))["ids"]
     print(f"manifest {Path(manifest).name}, split {args.split}: {len(ids)} objects; "
           f"policies {', '.join(args.policies)}; {args.episodes} episodes per timing")
-    print(f"env.step                              {env_per_phys * 1e6:9.1f} us / physics step "
-          f"({phys} physics steps in {step_s:.2f} s)")
-    print(f"  of which inside stepSimulation      {sim_s / max(phys, 1) * 1e6:9.1f} us / physics step")
-    print(f"env step cost / raw stepping          {step_s / max(sim_s, 1e-9):9.2f} x   (same steps, same scenes)")
-    print(f"raw stepSimulation, all pins pressing {raw * 1e6:9.1f} us / physics step (fresh scene, no env)")
-    print(f"episode wall time, mean               {np.mean(walls):9.2f} s")
-    print(f"episodes / minute / core              {60.0 / np.mean(walls):9.1f}")
-    print(f"episode wall with MCAP logs, mean     {np.mean(walls_log):9.2f} s "
-          f"({log_bytes / max(args.episodes, 1) / 1024:.1f} KiB per episode)")
-    print(f"MCAP logging overhead                 {np.mean(walls_log) / np.mean(walls):9.3f} x")
-    print(f"32-ray rayTestBatch                   {ray * 1e6:9.1f} us / call")
-    print(f"pin features (rays + frames)          {feat * 1e6:9.1f} us / call, "
-          f"{100 * feat / (substeps * env_per_phys):.1f}% of a control step ({substeps} physics steps)")
-    for sec, n in q1:
-        print(f"generalized Q1 at a grasp             {sec * 1e3:9.1f} ms ({n} contacts)")
+    for engine, r in results.items():
+        report(r, engine, args)
+    if "pybullet" in results and "mujoco" in results:
+        compare(results["pybullet"], results["mujoco"])
     return 0
 
 

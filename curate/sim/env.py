@@ -1,6 +1,6 @@
 """The pin-pression grasping environment (gymnasium id ``curate/PinPression-v0``).
 
-One episode: a fresh PyBullet world with one manifest object at its resting pose and the
+One episode: a fresh world (PyBullet, or MuJoCo with ``engine="mujoco"``) with one manifest object at its resting pose and the
 gripper above it, top-down, pins retracted. Each policy step sets the 32 pin targets and runs
 ``physics_hz / control_hz`` physics steps. Layout of the observation and action, the episode
 logic and the reward units are in ``docs/observation.md``; physics choices in ``docs/physics.md``.
@@ -31,10 +31,13 @@ from gymnasium import spaces
 from curate.errors import CurateError
 from curate.sim import scene as sc
 from curate.sim.encoder import FEATURE_DIM, get_encoder, load_pointcloud, object_feature
+from curate.sim.engines import ENGINES, Engine, make_engine
 from curate.sim.features import BASE_SIZE, per_pin_size, pin_features, to_frame
 from curate.sim.gripper import GripperSpec
 
 STAGES = ("ground", "air", "done")
+MUJOCO_HZ = 480
+"""MuJoCo's physics rate for both grippers (measured, docs/sim2sim.md)."""
 MODES = ("gwl", "gtl", "chi1_0", "chi1_1")
 FORCE_MODES = ("per_pin", "total")
 
@@ -101,6 +104,14 @@ class EnvConfig:
     """Folder of the object-feature cache ('' = $CURATE_CACHE_DIR/features or ~/.cache/curate)."""
     q1_alpha: float | None = None
     """Distance weight alpha (1/m) of the generalized Q1; None uses curate.sim.q1's default."""
+    engine: str = "pybullet"
+    """Physics engine: ``"pybullet"`` or ``"mujoco"`` (docs/sim2sim.md)."""
+    mujoco_cone: str = "elliptic"
+    """MuJoCo only: friction cone, ``"elliptic"`` or ``"pyramidal"`` (docs/sim2sim.md)."""
+    mujoco_impratio: float = 10.0
+    """MuJoCo only: frictional-to-normal impedance ratio (docs/sim2sim.md)."""
+    mujoco_condim: int = 3
+    """MuJoCo only: object contact dimensions, 3 (sliding), 4 (+ torsional) or 6 (+ rolling)."""
 
     def validate(self) -> None:
         if self.grid not in (3, 4, 5):
@@ -113,14 +124,22 @@ class EnvConfig:
             raise CurateError(f"force_mode must be one of {FORCE_MODES}, not {self.force_mode!r}")
         if self.max_steps < 1 or self.force_n <= 0 or self.lift_height_m <= 0:
             raise CurateError("max_steps, force_n and lift_height_m must be positive")
+        if self.engine not in ENGINES:
+            raise CurateError(f"engine must be one of {ENGINES}, not {self.engine!r}")
         if self.physics_hz < 0 or self.control_hz <= 0 or self.resolved_physics_hz() % self.control_hz:
             raise CurateError(f"physics_hz {self.resolved_physics_hz()} must be a multiple of control_hz {self.control_hz}")
 
     def resolved_physics_hz(self) -> int:
-        """``physics_hz``, or the gripper's measured default when it is 0."""
+        """``physics_hz``, or the engine's and gripper's measured default when it is 0."""
         if self.physics_hz:
             return self.physics_hz
+        if self.engine == "mujoco":
+            return MUJOCO_HZ
         return 240 if self.gripper == "pin" else 480
+
+    def mujoco_settings(self) -> dict[str, Any]:
+        """The ``MujocoConfig`` fields this config sets (curate.sim.engines.mujoco)."""
+        return {"cone": self.mujoco_cone, "impratio": self.mujoco_impratio, "condim": self.mujoco_condim}
 
     def drive_force(self) -> float:
         """Force of one drive: a pin, or a WSG50 jaw."""
@@ -253,8 +272,8 @@ class PinPressionEnv(gymnasium.Env):
             pin_rolling_friction=cfg.pin_rolling_friction,
             pin_spinning_friction=cfg.pin_spinning_friction,
         )
-        self._client: int | None = None
-        self._scene: sc.Scene | None = None
+        self._engine: Engine | None = None
+        self._loaded = False
         self.current_object: dict[str, Any] = {}
 
     # -- object data -------------------------------------------------------------------------
@@ -275,7 +294,6 @@ class PinPressionEnv(gymnasium.Env):
         """New episode. ``options``: ``{"object": id}`` picks the object (else a seeded choice
         over the split); ``{"yaw_deg": a}`` fixes the yaw (else a seeded draw in
         +-``yaw_range_deg``). info: object_id, dataset, pointcloud, normals, stage, yaw_deg."""
-        from curate.manifest import resolve_path
 
         super().reset(seed=seed)
         options = options or {}
@@ -295,16 +313,18 @@ class PinPressionEnv(gymnasium.Env):
         pts, nrm, feat = self._object_data(entry)
         self._feature = feat
         pos, quat = sc.object_start_pose(entry, pts, yaw, self.physics.grasp_xy)
-        if self._client is None:
-            self._client = sc.connect()
-        urdf = resolve_path(self.manifest_path, entry["urdf"])
-        self._scene = sc.build_scene(self._client, urdf, self.gripper_spec, self.physics, pos, quat,
-                                     self.config.drive_force())
+        if self._engine is None:
+            self._engine = make_engine(self.config.engine, **(
+                self.config.mujoco_settings() if self.config.engine == "mujoco" else {}))
+        self._loaded = False
+        self._engine.load(entry, self.manifest_path, self.gripper_spec, self.physics, pos, quat,
+                          self.config.drive_force())
+        self._loaded = True
         self._t = 0.0
         self._step_i = 0
         self._stage = "ground"
         self._lift_target = 0.0
-        self._targets = np.zeros(len(self._scene.drive_joints))
+        self._targets = np.zeros(self._engine.n_drives)
         self._slot_targets = np.zeros(self.n_pins)
         self._penetration = 0.0
         self._mode: str | None = None
@@ -315,13 +335,13 @@ class PinPressionEnv(gymnasium.Env):
         self._success = False
         self._yaw = yaw
         self._advance(int(round(self.config.settle_s * self.config.physics_hz)), lifting=False)
-        self._start_com_z = float(sc.object_com(self._scene)[2])
+        self._start_com_z = float(self._engine.object_com()[2])
         info = {"object_id": entry["id"], "dataset": self._dataset(entry),
                 "pointcloud": pts.copy(), "normals": nrm.copy(), "stage": self._stage, "yaw_deg": yaw}
         return self._observe(), info
 
     def step(self, action):
-        if self._scene is None:
+        if not self._loaded:
             raise CurateError("call reset() before step()")
         if self._stage == "done":
             raise CurateError("episode is over; call reset()")
@@ -337,7 +357,7 @@ class PinPressionEnv(gymnasium.Env):
         elif cfg.mode == "chi1_1" and self._step_i == 0:
             chi1 = True
         last = self._step_i + 1 >= cfg.max_steps
-        before = sc.slot_extensions(self._scene)
+        before = self._engine.slot_extensions()
         terminal = False
         if self._stage == "ground":
             self._set_targets(slot_targets)
@@ -361,7 +381,7 @@ class PinPressionEnv(gymnasium.Env):
             self._finish()
             g = 1.0 if self._success else -1.0
             r_grasp = 2000.0 * g + 1000.0 * self._q1 - 250.0 * self._t_grasp - 50.0 * self._t_lift
-        moved = float(np.abs(sc.slot_extensions(self._scene) - before).sum())
+        moved = float(np.abs(self._engine.slot_extensions() - before).sum())
         # Pin movement in centimetres, plus 10 per step taken (docs/observation.md).
         r_effici = -100.0 * moved - 10.0
         info = {
@@ -374,10 +394,10 @@ class PinPressionEnv(gymnasium.Env):
         return self._observe(), float(r_grasp + r_effici), terminal, False, info
 
     def close(self) -> None:
-        if self._client is not None:
-            sc.disconnect(self._client)
-            self._client = None
-            self._scene = None
+        if self._engine is not None:
+            self._engine.close()
+            self._engine = None
+            self._loaded = False
 
     # -- episode internals -------------------------------------------------------------------
     @staticmethod
@@ -386,32 +406,30 @@ class PinPressionEnv(gymnasium.Env):
         return str(src.get("dataset") or entry["id"].split("/", 1)[0])
 
     def _set_targets(self, slot_targets: np.ndarray) -> None:
-        s = self._scene
+        e = self._engine
         self._slot_targets = slot_targets.copy()
         if self.gripper_spec.kind == "pin":
             self._targets = slot_targets.copy()
         else:
             # A jaw follows the mean target of its finger's slots.
-            self._targets = np.array([slot_targets[s.signs > 0].mean(), slot_targets[s.signs < 0].mean()])
-        sc.set_drive_targets(s, self._targets)
+            self._targets = np.array([slot_targets[e.signs > 0].mean(), slot_targets[e.signs < 0].mean()])
+        e.set_drive_targets(self._targets)
 
     def _advance(self, n: int, lifting: bool) -> None:
         """Run ``n`` physics steps; when ``lifting``, raise the lift target at lift_speed."""
-        import pybullet as p
-
-        s = self._scene
+        e = self._engine
         top = self.config.lift_height_m
         rise = self.config.lift_speed_mps * self._dt
         for _ in range(n):
             if lifting and self._lift_target < top:
                 self._lift_target = min(top, self._lift_target + rise)
-                sc.set_lift_target(s, self._lift_target)
+                e.set_lift_target(self._lift_target)
                 self._t_lift += self._dt
-            p.stepSimulation(physicsClientId=s.client)
+            e.step()
             self._t += self._dt
             if self.physics_hook is not None:
                 self.physics_hook(self)
-            pen = sc.deepest_penetration(s)
+            pen = e.deepest_penetration()
             if pen > self._penetration:
                 self._penetration = pen
 
@@ -420,7 +438,7 @@ class PinPressionEnv(gymnasium.Env):
         from curate.sim.q1 import generalized_q1
 
         self._lifted = True
-        cts = sc.contacts(self._scene)
+        cts = self._engine.contacts()
         if not cts:
             self._q1 = 0.0
             return
@@ -433,7 +451,7 @@ class PinPressionEnv(gymnasium.Env):
         kw: dict[str, Any] = {"scale": scale}
         if self.config.q1_alpha is not None:
             kw["alpha"] = self.config.q1_alpha
-        self._q1 = float(generalized_q1(pts, nrm, dist, mu, sc.object_com(self._scene), **kw))
+        self._q1 = float(generalized_q1(pts, nrm, dist, mu, self._engine.object_com(), **kw))
 
     def _finish(self) -> None:
         """Complete the lift with the pins held, hold still, and judge success."""
@@ -442,26 +460,26 @@ class PinPressionEnv(gymnasium.Env):
         if steps_left > 0:
             self._advance(steps_left, lifting=True)
         self._advance(int(round(cfg.hold_s * cfg.physics_hz)), lifting=False)
-        rose = float(sc.object_com(self._scene)[2]) - self._start_com_z
+        rose = float(self._engine.object_com()[2]) - self._start_com_z
         self._success = bool(
             rose >= cfg.lift_height_m - cfg.success_drop_m
-            and sc.object_gripper_touching(self._scene)
+            and self._engine.touching()
             and self._penetration <= cfg.max_penetration_m
         )
         self._stage = "done"
 
     def _observe(self) -> np.ndarray:
-        s = self._scene
+        e = self._engine
         cfg = self.config
-        opos, oquat = sc.object_pose(s)
-        gpos, gquat = sc.palm_pose(s)
+        opos, oquat = e.object_pose()
+        gpos, gquat = e.palm_pose()
         g_in_o = to_frame(gpos[None], opos, oquat)[0]
         gq_in_o = _quat_in_frame(gquat, oquat)
         stage = np.zeros(len(STAGES))
         stage[STAGES.index(self._stage)] = 1.0
         step = np.zeros(cfg.max_steps)
         step[min(self._step_i, cfg.max_steps - 1)] = 1.0
-        f = pin_features(s)
+        f = pin_features(e)
         obs = np.concatenate([opos, oquat, self._feature, gpos, gquat, g_in_o, gq_in_o, stage, step,
                               f.ravel()]).astype(np.float32)
         return obs
@@ -473,21 +491,21 @@ class PinPressionEnv(gymnasium.Env):
 
     def snapshot(self) -> dict[str, Any]:
         """The current sim state as plain python lists and floats (see the env contract)."""
-        if self._scene is None:
+        if not self._loaded:
             raise CurateError("call reset() before snapshot()")
-        s = self._scene
-        opos, oquat = sc.object_pose(s)
-        gpos, gquat = sc.palm_pose(s)
+        e = self._engine
+        opos, oquat = e.object_pose()
+        gpos, gquat = e.palm_pose()
         return {
             "t": self._t,
             "object_pose": {"position": opos.tolist(), "quaternion": oquat.tolist()},
             "gripper_pose": {"position": gpos.tolist(), "quaternion": gquat.tolist()},
-            "pin_extensions": sc.slot_extensions(s).tolist(),
+            "pin_extensions": e.slot_extensions().tolist(),
             "pin_targets": self._slot_targets.tolist(),
             "contacts": [
                 {"pin": c["pin"], "position": c["position"].tolist(), "normal": c["normal"].tolist(),
                  "force": c["force"], "distance": c["distance"]}
-                for c in sc.contacts(s)
+                for c in e.contacts()
             ],
             "stage": self._stage,
         }

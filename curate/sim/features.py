@@ -19,14 +19,15 @@ not from the tip, means a tip already touching or pressed into the surface still
 rays only see the object (a collision-group mask). A ray that misses reports the far end of the
 gap as its hit point, so the distance is then the free travel left to the far face.
 
-The 32 rays go in one ``rayTestBatch`` call (about 100 us); compute features at policy steps.
+The rays are the engine's (``Engine.cast_rays``: one ``rayTestBatch`` in PyBullet, about
+100 us; ``mj_ray`` per pin in MuJoCo); compute features at policy steps.
 """
 
 from __future__ import annotations
 
-import numpy as np
+from typing import Any
 
-from curate.sim.scene import OBJECT_GROUP, Scene, object_pose, palm_pose, slot_extensions
+import numpy as np
 
 BASE_SIZE = 15
 
@@ -51,45 +52,32 @@ def to_frame(points: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> np.ndarra
     return (points - pos) @ _rot(quat)
 
 
-def pin_geometry(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Slot faces (n, 3) and unit pin directions (n, 3) in the world, and extensions (n,)."""
-    ppos, pquat = palm_pose(scene)
+def pin_geometry(engine: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slot faces (n, 3) and unit pin directions (n, 3) in the world, and extensions (n,),
+    of the scene loaded in ``engine`` (a curate.sim.engines.Engine)."""
+    ppos, pquat = engine.palm_pose()
     r = _rot(pquat)
-    faces = scene.faces_palm @ r.T + ppos
-    dirs = np.zeros_like(scene.faces_palm)
-    dirs[:, 1] = -scene.signs
+    faces = engine.faces_palm @ r.T + ppos
+    dirs = np.zeros_like(engine.faces_palm)
+    dirs[:, 1] = -engine.signs
     dirs = dirs @ r.T
-    return faces, dirs, slot_extensions(scene)
+    return faces, dirs, engine.slot_extensions()
 
 
-def cast_rays(scene: Scene, faces: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cast_rays(engine: Any, faces: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Hit points (n, 3) world and hit distances from the faces (n,) along ``dirs``.
 
     A miss gives the ray's end (the far finger face) and the full gap length.
     """
-    import pybullet as p
-
-    length = 2 * scene.spec.travel_m
-    ends = faces + dirs * length
-    res = p.rayTestBatch(
-        faces.tolist(), ends.tolist(), collisionFilterMask=OBJECT_GROUP,
-        physicsClientId=scene.client,
-    )
-    hits = ends.copy()
-    dist = np.full(len(faces), length)
-    for i, r in enumerate(res):
-        if r[0] == scene.obj:
-            hits[i] = r[3]
-            dist[i] = r[2] * length
-    return hits, dist
+    return engine.cast_rays(faces, dirs, 2 * engine.travel_m)
 
 
-def pin_features(scene: Scene) -> np.ndarray:
+def pin_features(engine: Any) -> np.ndarray:
     """(n_pins, 15 + n_pins) float32 feature matrix, rows in slot order (see the module doc)."""
-    faces, dirs, ext = pin_geometry(scene)
+    faces, dirs, ext = pin_geometry(engine)
     tips = faces + dirs * ext[:, None]
-    hits, hit_dist = cast_rays(scene, faces, dirs)
-    opos, oquat = object_pose(scene)
+    hits, hit_dist = cast_rays(engine, faces, dirs)
+    opos, oquat = engine.object_pose()
     n = len(faces)
     out = np.zeros((n, per_pin_size(n)), dtype=np.float64)
     out[:, 0:3] = tips
@@ -98,6 +86,6 @@ def pin_features(scene: Scene) -> np.ndarray:
     out[:, 9:12] = to_frame(hits, opos, oquat)
     out[:, 12] = hit_dist - ext
     out[:, 13] = ext
-    out[:, 14] = scene.signs
+    out[:, 14] = engine.signs
     out[np.arange(n), BASE_SIZE + np.arange(n)] = 1.0
     return out.astype(np.float32)
