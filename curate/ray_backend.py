@@ -4,7 +4,8 @@ Only :mod:`curate.backends` calls into this module (it picks the backend); ``ray
 inside functions, so curate runs without the ``curate[ray]`` extra until a user asks for Ray.
 
 - :func:`connect` joins the cluster at ``address`` (``auto``, ``ray://HOST:10001``, ``HOST:6379``),
-  or, with no address, an instance this process already started, else starts a local one.
+  or, with no address, an instance this process already started, else starts a local one. The
+  driver's ``CURATE_*`` variables go to every worker (the job's runtime env).
 - :func:`run_pipeline` runs one Ray task per object (``num_cpus=1``, so Ray sets
   ``OMP_NUM_THREADS=1`` in the worker), at most ``workers`` in flight. A worker that dies (a
   segfault in a native library) is retried once by Ray; an object that kills its worker twice
@@ -43,8 +44,15 @@ def connect(address: str | None, workers: int | None) -> int:
     """
     ray = _ray()
     if not ray.is_initialized():
+        # Workers' stdout (pybullet's banner, per-object chatter) would garble the progress
+        # bar; it stays in Ray's session logs, and errors come back as exceptions.
         kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                               "configure_logging": False}
+        # The store, caches and caps are named by CURATE_* variables: a worker on another node
+        # must see the driver's, not its own.
+        env = {k: v for k, v in os.environ.items() if k.startswith("CURATE_")}
+        if env:
+            kw["runtime_env"] = {"env_vars": env}
         if address:
             kw["address"] = address
         elif workers:
@@ -63,11 +71,30 @@ def _crash(exc: BaseException) -> bool:
                       | ray.exceptions.NodeDiedError)
 
 
-def _pipeline_task(task: Any, recipe: Any, store_root: str) -> tuple[str, dict[str, Any], bool]:
+def _pipeline_task(task: Any, recipe: Any, store_root: str, tools: dict[str, str]) -> tuple[str, dict[str, Any], bool]:
     from curate.backends import _run_task
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    check_tools(tools)
     return _run_task(task, recipe, store_root)
+
+
+def check_tools(expected: dict[str, str]) -> None:
+    """Raise unless this worker runs the driver's tool versions.
+
+    The driver computes each store key with its own versions; a node with another trimesh or
+    CoACD would store different bytes under that key, so the build stops instead.
+    """
+    import socket
+
+    from curate.store import tool_versions
+
+    mine = tool_versions()
+    diff = {k: (v, mine.get(k)) for k, v in expected.items() if mine.get(k) != v}
+    if diff:
+        parts = ", ".join(f"{k} {theirs} here, {v} on the driver" for k, (v, theirs) in sorted(diff.items()))
+        raise CurateError(f"Ray worker on {socket.gethostname()}: {parts}; every node needs the "
+                          "driver's environment (docs/cluster.md)")
 
 
 def run_pipeline(
@@ -84,15 +111,18 @@ def run_pipeline(
     ``done`` when it is back (stage-level progress stays inside the Ray worker).
     """
     ray = _ray()
+    from curate.store import tool_versions
+
     remote = ray.remote(num_cpus=1, max_retries=1)(_pipeline_task)
     recipe_ref = ray.put(recipe)
+    tools = tool_versions()
     pending = deque(tasks)
     free = list(range(max(1, workers)))
     live: dict[Any, tuple[Any, int]] = {}
     while pending or live:
         while pending and free:
             t, slot = pending.popleft(), free.pop()
-            live[remote.remote(t, recipe_ref, store_root)] = (t, slot)
+            live[remote.remote(t, recipe_ref, store_root, tools)] = (t, slot)
             if on_status:
                 on_status(slot, t.record.id, "ray")
         done, _ = ray.wait(list(live), num_returns=1)

@@ -103,3 +103,12 @@ def test_backend_choice_is_checked():
         Backend("dask")
     with pytest.raises(CurateError, match="--backend ray"):
         Backend("local", "ray://head:10001")
+
+
+def test_worker_with_other_tool_versions_stops_the_build():
+    from curate.ray_backend import check_tools
+    from curate.store import tool_versions
+
+    check_tools(tool_versions())
+    with pytest.raises(CurateError, match=r"trimesh .* here, 0\.0 on the driver"):
+        check_tools({**tool_versions(), "trimesh": "0.0"})
