@@ -81,6 +81,33 @@ def object_key(source_hashes: list[str], params: dict[str, Any], orientation_see
     return hashlib.sha256(blob).hexdigest()
 
 
+INTEGRITY_KEY = "integrity"
+"""Key of ``result.json`` holding the sha256 of the rest of the document."""
+
+
+def _result_digest(result: dict[str, Any]) -> str:
+    blob = json.dumps({k: v for k, v in result.items() if k != INTEGRITY_KEY}, sort_keys=True,
+                      separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+def _files_match(odir: Path, entry: dict[str, Any]) -> bool:
+    """Whether every file named in ``entry`` matches its sha256 in ``entry["checksums"]``."""
+    sums = entry.get("checksums") or {}
+    names = {role: entry.get(role) for role in ("urdf", "visual", "pointcloud")}
+    names.update({f"collision[{i}]": c for i, c in enumerate(entry.get("collision") or [])})
+    for role, name in names.items():
+        if name is None:
+            continue
+        want = sums.get(role)
+        try:
+            if want is None or sha256_file(odir / name) != want:
+                return False
+        except OSError:
+            return False
+    return True
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -112,15 +139,31 @@ class Store:
         return self.root / "objects" / key[:2] / key
 
     def get(self, key: str) -> dict[str, Any] | None:
-        """The stored result for ``key``, or None when it was never completed."""
-        p = self.object_dir(key) / RESULT_FILE
+        """The stored result for ``key``, or None when it was never completed or fails its
+        hashes.
+
+        A result is used only when ``result.json`` matches its own ``integrity`` hash (written
+        by :meth:`commit`; results stored before it existed have none) and every file the
+        entry lists matches its sha256 in ``checksums``. Anything else (disk trouble, a hand
+        edit, a file truncated by a crash of the machine) is treated as missing, so the object
+        is rebuilt, never used.
+        """
+        return self._read(self.object_dir(key))
+
+    @staticmethod
+    def _read(odir: Path) -> dict[str, Any] | None:
         try:
-            return json.loads(p.read_bytes())
-        except FileNotFoundError:
-            return None
+            doc = json.loads((odir / RESULT_FILE).read_bytes())
         except (OSError, ValueError):
-            # A corrupt result (disk trouble, a hand edit) is treated as missing: it is rebuilt.
             return None
+        if not isinstance(doc, dict):
+            return None
+        want = doc.pop(INTEGRITY_KEY, None)
+        if want is not None and want != _result_digest(doc):
+            return None
+        if doc.get("status") == "ok" and not _files_match(odir, doc.get("entry", {})):
+            return None
+        return doc
 
     @contextlib.contextmanager
     def lock(self, key: str) -> Iterator[None]:
@@ -150,14 +193,21 @@ class Store:
 
         If another process committed the same key first, its (identical) result is kept.
         """
-        data = json.dumps(result, sort_keys=True, indent=1).encode()
+        doc = {**result, INTEGRITY_KEY: _result_digest(result)}
+        data = json.dumps(doc, sort_keys=True, indent=1).encode()
         atomic_write_bytes(staged / RESULT_FILE, data)
         final = self.object_dir(key)
         final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists() and self._read(final) is None:
+            # A stored entry that fails its hashes: moved aside (one rename, so a reader sees
+            # the old folder or none) and replaced. The caller holds the key's lock.
+            bad = self.root / "tmp" / f"{key[:12]}.failed-hash.{os.getpid()}"
+            os.rename(final, bad)
+            shutil.rmtree(bad, ignore_errors=True)
         try:
             os.rename(staged, final)
         except OSError:
-            if not (final / RESULT_FILE).exists():
+            if self._read(final) is None:
                 raise
         return final
 
