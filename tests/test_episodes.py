@@ -1,4 +1,5 @@
-"""MCAP episode logs: round trip with the plain reader, recovery of a cut file, replay, analysis."""
+"""MCAP episode logs: round trip with the plain reader, the Foxglove channels through the
+matching protobuf decoder, recovery of a cut file, replay, analysis."""
 
 from __future__ import annotations
 
@@ -6,14 +7,22 @@ import numpy as np
 import orjson
 import pytest
 import trimesh
-import zstandard
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from simkit import primitive_manifest
 
 from curate.episodes import schemas
 from curate.episodes.analyze import analyze, rotation_angle_deg
 from curate.episodes.cli import run_logs
-from curate.episodes.reader import LogError, expand_logs, iter_messages, read_episode, read_metadata
+from curate.episodes.foxglove_msgs import display_mesh
+from curate.episodes.reader import (
+    LogError,
+    expand_logs,
+    iter_messages,
+    read_display_mesh,
+    read_episode,
+    read_metadata,
+)
 from curate.episodes.recover import recover
 from curate.episodes.writer import CHUNK_SIZE, EpisodeWriter
 
@@ -34,10 +43,11 @@ def write_synthetic(path, mesh_path, steps=60, terminal=True):
     rng = np.random.default_rng(0)
     meta = {"episode": 4, "seed": 11, "policy": "passive", "object_id": "prim/box", "dataset": "prim",
             "manifest": "m", "split": "test", "run_seed": 0, "env_config": {"grid": 4}}
+    feature = rng.random(512).astype(np.float32)  # constant within an episode, as in the env
     with EpisodeWriter(path, meta) as w:
         w.mesh(mesh_path)
         for k in range(steps + 1):
-            parts = {"object_feature": rng.random(512), "pins": rng.random((32, 47)), "stage": np.eye(3)[0]}
+            parts = {"object_feature": feature, "pins": rng.random((32, 47)).astype(np.float32), "stage": np.eye(3, dtype=np.float32)[0]}
             info = {"object_id": "prim/box", "dataset": "prim", "stage": "ground", "success": k == steps,
                     "Q1": 0.25, "T_grasp": 1.5, "T_lift": 2.0, "mode": "GwL", "r_grasp": 0.0, "r_effici": -10.0}
             w.record(k, 0.25 * k, parts, info, snapshot(k), action=None if k == 0 else np.full(34, 0.01),
@@ -58,49 +68,105 @@ def synthetic_log(tmp_path_factory, box_obj):
     return write_synthetic(tmp_path_factory.mktemp("logs") / "ep.mcap", box_obj)
 
 
-def test_plain_reader_reads_every_channel(synthetic_log, box_obj):
+FOXGLOVE = {"/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate"}
+
+
+def test_plain_reader_reads_every_channel(synthetic_log):
     with open(synthetic_log, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
         counts = {}
         for schema, channel, message in reader.iter_messages():
-            assert schema is not None and schema.encoding == "jsonschema"
-            assert channel.message_encoding == "json"
-            msg = orjson.loads(message.data)
-            assert isinstance(msg, dict)
+            assert schema is not None
+            if channel.topic in FOXGLOVE:
+                assert (schema.name, schema.encoding, channel.message_encoding) == (FOXGLOVE[channel.topic], "protobuf", "protobuf")
+            else:
+                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+                assert isinstance(orjson.loads(message.data), dict)
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
         assert {"/tf", "/scene", "/action", "/reward", "/pins", "/contacts", "/object/pose",
                 "/gripper/pose", "/info", "/observation/pins", "/observation/object_feature"} <= set(counts)
         assert counts["/action"] == 60 and counts["/info"] == 61 and counts["/scene"] == 62
-        # zstd chunks of at most 64 KiB (plus the one message that overflows a chunk).
-        assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
+        # The object feature is the same every step: written once, carried forward by readers.
+        assert counts["/observation/object_feature"] == 1 and counts["/observation/pins"] == 61
+        # zstd chunks: the mesh's own, then one per control step.
+        assert all(c.compression == "zstd" for c in summary.chunk_indexes)
         assert max(c.uncompressed_size for c in summary.chunk_indexes) < CHUNK_SIZE + 32 * 1024
-        metas = list(reader.iter_metadata())
-        assert [m.name for m in metas] == [schemas.METADATA_NAME]
-        attachments = list(reader.iter_attachments())
-    assert len(attachments) == 1 and attachments[0].name == schemas.MESH_ATTACHMENT
-    assert zstandard.ZstdDecompressor().decompress(attachments[0].data) == box_obj.read_bytes()
+        assert len(summary.chunk_indexes) == 1 + 61
+        assert [m.name for m in reader.iter_metadata()] == [schemas.METADATA_NAME]
+        assert list(reader.iter_attachments()) == []  # the mesh is written once, on /scene
     assert read_metadata(synthetic_log)["env_config"] == {"grid": 4}
 
 
-def test_messages_follow_their_schemas(synthetic_log):
+def test_json_messages_follow_their_schemas(synthetic_log):
     jsonschema = pytest.importorskip("jsonschema")
+    n = 0
     with open(synthetic_log, "rb") as fh:
-        for schema, _channel, message in make_reader(fh).iter_messages():
-            jsonschema.validate(orjson.loads(message.data), orjson.loads(schema.data))
+        for schema, channel, message in make_reader(fh).iter_messages():
+            if channel.message_encoding == "json":
+                jsonschema.validate(orjson.loads(message.data), orjson.loads(schema.data))
+                n += 1
+    assert n > 60 * 8
 
 
-def test_foxglove_messages(synthetic_log):
+def test_foxglove_channels_decode_with_the_protobuf_decoder(synthetic_log, box_obj):
+    """/tf and /scene decoded by mcap_protobuf's DecoderFactory from the schemas in the file."""
+    with open(synthetic_log, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        decoded = [(c.topic, msg) for _s, c, _m, msg in reader.iter_decoded_messages(topics=["/tf", "/scene"])]
+    tfs = [m for t, m in decoded if t == "/tf"]
+    scenes = [m for t, m in decoded if t == "/scene"]
+    assert len(tfs) == 61 and len(scenes) == 62
+    tf = tfs[3]
+    assert type(tf).DESCRIPTOR.full_name == "foxglove.FrameTransforms"
+    assert {(t.parent_frame_id, t.child_frame_id) for t in tf.transforms} == {("world", "object"), ("world", "gripper")}
+    obj = {t.child_frame_id: t for t in tf.transforms}["object"]
+    assert obj.translation.z == pytest.approx(0.03 + 0.01 * 3) and obj.timestamp.ToNanoseconds() == 750_000_000
+    mesh = scenes[0].entities[0]
+    assert mesh.id == "object" and mesh.frame_id == "object" and mesh.frame_locked
+    tri = mesh.triangles[0]
+    box = trimesh.load(box_obj, force="mesh")
+    assert len(tri.indices) == 12 * 3 and len(tri.points) == 8
+    pts = np.array([[p.x, p.y, p.z] for p in tri.points])
+    assert np.allclose(np.sort(pts, axis=0), np.sort(box.vertices, axis=0), atol=1e-4)
+    meta = {kv.key: kv.value for kv in mesh.metadata}
+    assert meta["source"] == "box.obj" and meta["faces"] == "12" and meta["face_budget"] == "2000"
+    pins = scenes[1].entities[0]
+    assert pins.id == "pins" and pins.frame_id == "gripper" and len(pins.spheres) == 32
+    assert pins.spheres[0].size.x == pytest.approx(0.014)
+    # curate's own reader gives the same content as dicts.
     ep = read_episode(synthetic_log, ["/tf", "/scene"])
-    tf = ep.messages("/tf")[3]["transforms"]
-    assert {t["child_frame_id"] for t in tf} == {"object", "gripper"}
-    assert all(t["parent_frame_id"] == "world" for t in tf)
-    obj = ep.messages("/scene")[0]["entities"][0]
-    assert obj["id"] == "object" and obj["frame_locked"] and obj["frame_id"] == "object"
-    tri = obj["triangles"][0]
-    assert len(tri["indices"]) == 12 * 3 and len(tri["points"]) == 8
-    pins = ep.messages("/scene")[1]["entities"][0]
-    assert pins["id"] == "pins" and len(pins["spheres"]) == 32
+    t3 = ep.messages("/tf")[3]["transforms"]
+    assert {t["child_frame_id"] for t in t3} == {"object", "gripper"}
+    assert t3[0]["timestamp"] == {"sec": 0, "nsec": 750_000_000}
+    v, f, meta2 = read_display_mesh(synthetic_log)
+    assert v.shape == (8, 3) and f.shape == (12, 3) and meta2 == meta
+
+
+def test_display_mesh_is_decimated_to_the_budget(tmp_path):
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.03)  # 20,480 faces
+    path = tmp_path / "sphere.obj"
+    sphere.export(path)
+    v, f, n_src = display_mesh(path, 2000)
+    assert n_src == 20480 and 1800 <= len(f) <= 2000
+    assert np.allclose(v.min(0), -0.03, atol=1e-3) and np.allclose(v.max(0), 0.03, atol=1e-3)
+    r = np.linalg.norm(v, axis=1)
+    assert np.all(np.abs(r - 0.03) < 1e-3)  # still the sphere, not a blob
+    assert np.all(v * 2**14 == np.round(v * 2**14))  # on the 2^-14 m grid
+
+
+def test_observation_parts_are_carried_forward(synthetic_log):
+    ep = read_episode(synthetic_log)
+    rng = np.random.default_rng(0)
+    feature = rng.random(512)
+    for k in range(5):
+        want = {"object_feature": feature, "pins": rng.random((32, 47)), "stage": np.eye(3)[0]}
+        rng.random((32, 3))  # the pin tips drawn after each step's parts
+        got = ep.observation(k)
+        assert set(got) == set(want)
+        for name, a in want.items():
+            assert got[name].shape == a.shape
+            assert np.array_equal(got[name], a.astype(np.float32))
 
 
 def test_episode_result_and_rotation(synthetic_log):
@@ -131,7 +197,7 @@ def test_recover_truncated_file(tmp_path, synthetic_log):
     fixed = tmp_path / "fixed.mcap"
     rep = recover(cut, fixed)
     assert not rep.complete and rep.error
-    assert rep.attachments == 1 and rep.metadata == 1
+    assert rep.metadata == 1
     full = [(t, ts, m) for t, _, ts, m in iter_messages(synthetic_log)]
     got = [(t, ts, m) for t, _, ts, m in iter_messages(fixed)]
     assert 0.3 * len(full) < len(got) < len(full)
@@ -199,7 +265,7 @@ def test_logs_cli_info_analyze(tmp_path, real_logs, capsys):
     logs = real_logs[3]
     assert run_logs(_ns(logs_command="info", logs=[str(logs)])) == 0
     out = capsys.readouterr().out
-    assert "/tf" in out and "foxglove.SceneUpdate" in out and "object_visual.obj.zst" in out
+    assert "/tf" in out and "foxglove.SceneUpdate" in out and "foxglove.FrameTransforms" in out
     plots = tmp_path / "plots"
     assert run_logs(_ns(logs_command="analyze", logs=[str(logs)], out=str(tmp_path / "a.json"), plots=str(plots))) == 0
     a = orjson.loads((tmp_path / "a.json").read_bytes())

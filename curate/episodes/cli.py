@@ -1,4 +1,4 @@
-"""``curate logs info|metrics|replay|analyze|recover|render LOG...``.
+"""``curate logs info|metrics|replay|analyze|recover|render|serve LOG...``.
 
 LOG arguments are MCAP files or folders (searched recursively for ``*.mcap``).
 """
@@ -52,6 +52,14 @@ def configure_logs(p: argparse.ArgumentParser) -> None:
                    help="follow: close view riding with the gripper (default); fixed: ground to 35 cm")
     q.add_argument("--shadows", action="store_true", help="cast shadows (about 1.5-2x the render time)")
     q.add_argument("--pause", type=float, default=1.0, help="seconds each episode's result stays up (default: 1)")
+
+    q = sub.add_parser("serve", help="play the logs to the Foxglove app over a WebSocket (Foxglove SDK server)")
+    q.add_argument("logs", nargs="+", metavar="LOG", help="episode logs or folders, played in the order given")
+    q.add_argument("--port", type=int, default=8765, help="TCP port (default: 8765, Foxglove's default; 0 picks a free one)")
+    q.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1; 0.0.0.0 for other machines)")
+    q.add_argument("--speed", type=float, default=1.0, help="playback speed, sim seconds per second (default: 1)")
+    q.add_argument("--loop", action="store_true", help="play the logs again and again")
+    q.add_argument("--once", action="store_true", help="exit after playing instead of holding the last frame until Ctrl-C")
 
     q = sub.add_parser("recover", help="rewrite a truncated MCAP into a valid indexed file")
     q.add_argument("logs", nargs=1, metavar="LOG")
@@ -137,6 +145,18 @@ def run_logs(args: argparse.Namespace) -> int:
             print(f"wrote {out}")
         if args.plots:
             print(f"plots in {args.plots}")
+        return 0
+    if cmd == "serve":
+        from curate.episodes.render import ordered_logs
+        from curate.episodes.serve import serve
+
+        def ready(port: int, url: str | None) -> None:
+            print(f"serving {len(paths)} log(s) on ws://{args.host}:{port}; playback starts when a client "
+                  f"subscribes (Foxglove: Open connection -> Foxglove WebSocket)" + (f"\n  {url}" if url else ""), flush=True)
+
+        rep = serve(ordered_logs(args.logs), host=args.host, port=args.port, speed=args.speed,
+                    loop=args.loop, once=args.once, on_ready=ready)
+        print(f"sent {rep.messages} messages from {rep.logs} log(s)")
         return 0
     if cmd == "render":
         from curate.episodes.render import format_report as format_render

@@ -1,7 +1,9 @@
 """Read episode MCAP files with the plain ``mcap`` reader.
 
 Nothing here imports the evaluator or the simulator: a log is read on its own, and the table
-is recomputed from it with :mod:`curate.metrics`.
+is recomputed from it with :mod:`curate.metrics`. Curate channels are JSON; the Foxglove
+channels (``/tf``, ``/scene``) are protobuf, decoded with ``mcap_protobuf``'s decoder into
+dicts of the same shape.
 """
 
 from __future__ import annotations
@@ -46,7 +48,18 @@ def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
     with open(path, "rb") as fh:
         reader = _open_reader(path, fh)
         for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None):
-            yield channel.topic, schema.name if schema else "", message.log_time, orjson.loads(message.data)
+            yield channel.topic, schema.name if schema else "", message.log_time, decode_message(schema, channel, message.data)
+
+
+def decode_message(schema: Any, channel: Any, data: bytes) -> dict[str, Any]:
+    """One message as a dict: JSON as is, protobuf (the Foxglove channels) field by field."""
+    if channel.message_encoding == "protobuf":
+        from curate.episodes.foxglove_msgs import decode
+
+        if schema is None:
+            raise LogError(f"channel {channel.topic!r}: protobuf messages without a schema")
+        return decode(schema.name, schema.data, data)
+    return orjson.loads(data)
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
@@ -66,16 +79,18 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     raise LogError(f"{path}: no {schemas.METADATA_NAME!r} metadata record: not a curate episode log")
 
 
-def read_mesh_attachment(path: str | Path) -> bytes | None:
-    """The object's visual mesh (OBJ bytes, decompressed), or None if the log has none."""
-    import zstandard
+def read_display_mesh(path: str | Path) -> tuple[Any, Any, dict[str, str]] | None:
+    """The object's display mesh from ``/scene``: vertices (n, 3), faces (m, 3) and the
+    entity's metadata (source file, its sha256, face counts), or None if the log has none."""
+    import numpy as np
 
-    path = Path(path)
-    with open(path, "rb") as fh:
-        reader = _open_reader(path, fh)
-        for a in reader.iter_attachments():
-            if a.name == schemas.MESH_ATTACHMENT:
-                return zstandard.ZstdDecompressor().decompress(a.data)
+    for _topic, _schema, _t, msg in iter_messages(path, ["/scene"]):
+        for e in msg["entities"]:
+            if e["id"] == "object" and e["triangles"]:
+                tri = e["triangles"][0]
+                v = np.array([[p["x"], p["y"], p["z"]] for p in tri["points"]], dtype=np.float64)
+                f = np.asarray(tri["indices"], dtype=np.int64).reshape(-1, 3)
+                return v, f, {kv["key"]: kv["value"] for kv in e["metadata"]}
     return None
 
 
@@ -94,6 +109,31 @@ class Episode:
     def final_info(self) -> dict[str, Any] | None:
         infos = self.messages("/info")
         return infos[-1] if infos else None
+
+    def observation(self, step: int) -> dict[str, Any]:
+        """The observation parts after ``step``, each as an array of its logged shape. A part
+        is logged only when it changes, so each one is its last message at or before ``step``.
+
+        Raises:
+            LogError: a part has no message up to ``step`` (or the log holds no observations).
+        """
+        import numpy as np
+
+        out: dict[str, Any] = {}
+        for topic, msgs in self.topics.items():
+            if not topic.startswith(schemas.OBSERVATION_PREFIX):
+                continue
+            last = None
+            for m in msgs:
+                if m["step"] > step:
+                    break
+                last = m
+            if last is None:
+                raise LogError(f"{self.path}: no {topic} message up to step {step}")
+            out[last["part"]] = np.asarray(last["data"], dtype=np.float32).reshape(last["shape"])
+        if not out:
+            raise LogError(f"{self.path}: no observation messages read")
+        return out
 
     @property
     def actions(self) -> list[list[float]]:

@@ -1,10 +1,10 @@
-"""JSON schemas of every episode-log channel.
+"""JSON schemas of the curate channels of an episode log.
 
-Each channel of an episode MCAP has one schema here, registered with encoding ``jsonschema``;
-messages are JSON (``orjson``). The ``foxglove.*`` schemas are JSON-schema versions of
-Foxglove's message definitions (FrameTransforms, SceneUpdate and the primitives they use),
-written from Foxglove's published schema documentation, so Foxglove's 3D panel shows the episode.
-A new channel is one entry in :data:`CHANNELS` plus the writer call that fills it.
+Each curate channel of an episode MCAP has one schema here, registered with encoding
+``jsonschema``; messages are JSON (``orjson``). The Foxglove-typed channels (``/tf``,
+``/scene``) use the Foxglove SDK's own protobuf messages and schemas instead
+(``foxglove_msgs.py``). A new curate channel is one entry in :data:`CHANNELS` plus the writer
+call that fills it.
 """
 
 from __future__ import annotations
@@ -31,69 +31,6 @@ def obj(props: dict[str, Any], required: list[str] | None = None, title: str | N
         s["title"] = title
     return s
 
-
-# --- Foxglove schemas (JSON-schema form) -------------------------------------------------
-TIME = obj({"sec": INT, "nsec": INT}, title="time")
-DURATION = obj({"sec": INT, "nsec": INT}, title="duration")
-VEC3 = obj({"x": NUM, "y": NUM, "z": NUM}, title="foxglove.Vector3")
-POINT3 = obj({"x": NUM, "y": NUM, "z": NUM}, title="foxglove.Point3")
-QUAT = obj({"x": NUM, "y": NUM, "z": NUM, "w": NUM}, title="foxglove.Quaternion")
-COLOR = obj({"r": NUM, "g": NUM, "b": NUM, "a": NUM}, title="foxglove.Color")
-POSE = obj({"position": VEC3, "orientation": QUAT}, title="foxglove.Pose")
-
-FRAME_TRANSFORM = obj(
-    {
-        "timestamp": TIME,
-        "parent_frame_id": STR,
-        "child_frame_id": STR,
-        "translation": VEC3,
-        "rotation": QUAT,
-    },
-    title="foxglove.FrameTransform",
-)
-FRAME_TRANSFORMS = obj({"transforms": arr(FRAME_TRANSFORM)}, title="foxglove.FrameTransforms")
-
-SPHERE = obj({"pose": POSE, "size": VEC3, "color": COLOR}, title="foxglove.SpherePrimitive")
-CUBE = obj({"pose": POSE, "size": VEC3, "color": COLOR}, title="foxglove.CubePrimitive")
-CYLINDER = obj(
-    {"pose": POSE, "size": VEC3, "bottom_scale": NUM, "top_scale": NUM, "color": COLOR},
-    title="foxglove.CylinderPrimitive",
-)
-TRIANGLES = obj(
-    {
-        "pose": POSE,
-        "points": arr(POINT3),
-        "color": COLOR,
-        "colors": arr(COLOR),
-        "indices": arr(INT),
-    },
-    title="foxglove.TriangleListPrimitive",
-)
-KEY_VALUE = obj({"key": STR, "value": STR}, title="foxglove.KeyValuePair")
-SCENE_ENTITY = obj(
-    {
-        "timestamp": TIME,
-        "frame_id": STR,
-        "id": STR,
-        "lifetime": DURATION,
-        "frame_locked": BOOL,
-        "metadata": arr(KEY_VALUE),
-        "arrows": arr({"type": "object"}),
-        "cubes": arr(CUBE),
-        "spheres": arr(SPHERE),
-        "cylinders": arr(CYLINDER),
-        "lines": arr({"type": "object"}),
-        "triangles": arr(TRIANGLES),
-        "texts": arr({"type": "object"}),
-        "models": arr({"type": "object"}),
-    },
-    required=["timestamp", "frame_id", "id"],
-    title="foxglove.SceneEntity",
-)
-SCENE_DELETION = obj({"timestamp": TIME, "type": INT, "id": STR}, title="foxglove.SceneEntityDeletion")
-SCENE_UPDATE = obj(
-    {"deletions": arr(SCENE_DELETION), "entities": arr(SCENE_ENTITY)}, title="foxglove.SceneUpdate"
-)
 
 # --- curate schemas ----------------------------------------------------------------------
 STAMP = {"step": INT, "t": NUM}
@@ -188,13 +125,11 @@ CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
     "/info": ("curate.StepInfo", INFO),
     "/episode/result": ("curate.EpisodeResult", RESULT),
     "/motion": ("curate.Motion", MOTION),
-    "/tf": ("foxglove.FrameTransforms", FRAME_TRANSFORMS),
-    "/scene": ("foxglove.SceneUpdate", SCENE_UPDATE),
 }
+"""The curate channels. ``/tf`` and ``/scene`` are Foxglove-typed: their protobuf schemas come
+from the Foxglove SDK (``curate.episodes.foxglove_msgs``), not from here."""
 OBSERVATION_PREFIX = "/observation/"
 OBSERVATION_SCHEMA = ("curate.ObservationPart", OBS_PART)
 
 METADATA_NAME = "curate.episode"
 """Name of the per-episode metadata record (string -> string map)."""
-MESH_ATTACHMENT = "object_visual.obj.zst"
-"""Name of the attachment holding the object's visual mesh (OBJ, zstd-compressed)."""

@@ -1,9 +1,21 @@
 """Write one episode to an MCAP file.
 
-Every channel is schemaful (JSON schema, JSON messages serialised with orjson; see
-``schemas.py``), so the plain ``mcap`` reader and Foxglove read everything. Chunks are
-zstd-compressed and at most ``chunk_size`` bytes (64 KiB by default), so a crash mid-episode
-loses at most the chunk being filled; ``curate logs recover`` rewrites such a file.
+The file is written by the Foxglove SDK's MCAP writer (``foxglove.open_mcap``), one SDK
+context per episode. Every channel is schemaful: the curate channels carry JSON (orjson) with a
+JSON schema (``schemas.py``); ``/tf`` and ``/scene`` carry the SDK's own protobuf messages and
+schemas (``foxglove_msgs.py``). The plain ``mcap`` reader reads everything, Foxglove shows it.
+
+Crash safety: chunks are zstd-compressed and closed (and the file flushed to the OS) at the end
+of every control step, so a process killed mid-episode loses at most the step in progress;
+``curate logs recover`` rewrites such a file. A message of :data:`LARGE_MESSAGE` bytes or more
+(the object's display mesh) gets a chunk of its own, so it never holds back the steps after it.
+Chunks also close at ``chunk_size`` (64 KiB), a bound for long steps such as the lift.
+
+Size: the object mesh is written once, as a display mesh of at most ``DISPLAY_FACES`` triangles
+(the full visual stays in the store and the manifest); observation parts and actions, float32
+in the env, are written as float32 (lossless), and an observation part is written only when it
+differs from its last written value (the object feature, for one, once per episode). Poses stay
+float64, so a replay compares them exactly.
 
 Log times are sim times (nanoseconds since reset), never wall-clock, so the same episode gives
 the same bytes.
@@ -11,6 +23,7 @@ the same bytes.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,10 +31,17 @@ from typing import Any
 import numpy as np
 import orjson
 
+from curate.episodes import foxglove_msgs as fx
 from curate.episodes import schemas
 
 CHUNK_SIZE = 64 * 1024
-PIN_TIP_RADIUS_M = 0.007
+LARGE_MESSAGE = 16 * 1024
+"""Messages of this many bytes or more get a chunk of their own."""
+ZSTD_LEVEL = 6
+"""Chunk compression level (zstd). Measured on an 11-step episode: level 3 gives 92.4 KB in
+46 ms of writing, 6 gives 89.3 KB in 45 ms, 9 88.3 KB in 75 ms, 19 83.1 KB in 556 ms."""
+PIN_TIP_RADIUS_M = fx.PIN_TIP_RADIUS_M
+DISPLAY_FACES = fx.DISPLAY_FACES
 _OPTS = orjson.OPT_SERIALIZE_NUMPY
 
 
@@ -29,45 +49,24 @@ def _ns(t: float) -> int:
     return max(0, int(round(float(t) * 1e9)))
 
 
-def _stamp(t: float) -> dict[str, int]:
-    ns = _ns(t)
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-
 def _floats(x: Any) -> list[float]:
     return np.asarray(x, dtype=np.float64).reshape(-1).tolist()
 
 
+def _f32(x: Any) -> np.ndarray:
+    """A flat float32 array: orjson writes each value as its shortest float32 text."""
+    return np.ascontiguousarray(np.asarray(x, dtype=np.float32).reshape(-1))
+
+
+def _flat(a: np.ndarray) -> np.ndarray | list[float]:
+    # float32 data stays float32 (lossless and about half the text); anything else float64.
+    if a.dtype == np.float32:
+        return np.ascontiguousarray(a.reshape(-1))
+    return a.astype(np.float64).reshape(-1).tolist()
+
+
 def _pose(p: Mapping[str, Any]) -> tuple[list[float], list[float]]:
     return _floats(p["position"]), _floats(p["quaternion"])
-
-
-_PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
-
-
-def scene_entity(t: float, frame_id: str, entity_id: str, frame_locked: bool, **primitives: Any) -> dict[str, Any]:
-    """A foxglove.SceneEntity with every primitive list present (empty unless given)."""
-    e: dict[str, Any] = {
-        "timestamp": _stamp(t),
-        "frame_id": frame_id,
-        "id": entity_id,
-        "lifetime": {"sec": 0, "nsec": 0},
-        "frame_locked": frame_locked,
-        "metadata": primitives.pop("metadata", []),
-    }
-    for k in _PRIMITIVES:
-        e[k] = primitives.pop(k, [])
-    if primitives:
-        raise ValueError(f"unknown scene primitives: {sorted(primitives)}")
-    return e
-
-
-def read_obj_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (n, 3) float64 and triangle indices (m, 3) int64 of a mesh file (trimesh)."""
-    import trimesh
-
-    mesh = trimesh.load(path, force="mesh", process=False)
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 
 
 class EpisodeWriter:
@@ -76,11 +75,14 @@ class EpisodeWriter:
     Usage::
 
         with EpisodeWriter(path, metadata) as w:
-            w.mesh(visual_path)                      # attachment + Foxglove scene entity
+            w.mesh(visual_path)                      # the display mesh, once, on /scene
             w.record(0, t, obs_parts, info, snapshot)  # after reset
             for each step k:
                 w.record(k, t, obs_parts, info, snapshot, action=a, reward=r, ...)
             w.result(result_dict)
+
+    ``step_ends`` lists (step, file offset) after each control step's chunk was flushed: a file
+    cut at or after that offset still holds the whole step.
     """
 
     def __init__(
@@ -90,80 +92,105 @@ class EpisodeWriter:
         *,
         chunk_size: int = CHUNK_SIZE,
         scene: bool = True,
+        display_faces: int = DISPLAY_FACES,
+        compression_level: int = ZSTD_LEVEL,
     ):
-        from mcap.writer import CompressionType, Writer
+        import foxglove
+        from foxglove.mcap import MCAPWriteOptions
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "wb")
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="curate")
-        self._schema_ids: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
+        # A context of its own: the file gets this episode's channels and nothing else
+        # logged in the process (another writer, a live server).
+        self._ctx = foxglove.Context()
+        opts = MCAPWriteOptions(chunk_size=int(chunk_size), compression_level=int(compression_level),
+                                compression_threads=0, profile="")
+        self._mcap = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._ctx, writer_options=opts)
+        self._channels: dict[str, Any] = {}
+        self._last_part: dict[str, bytes] = {}
         self._scene = scene
+        self._display_faces = int(display_faces)
         self._return = 0.0
         self._closed = False
+        self.step_ends: list[tuple[int, int]] = []
         meta = {str(k): v if isinstance(v, str) else orjson.dumps(v, option=_OPTS).decode() for k, v in metadata.items()}
-        self._w.add_metadata(schemas.METADATA_NAME, meta)
+        self._mcap.write_metadata(schemas.METADATA_NAME, meta)
 
     # -- channels ----------------------------------------------------------------------
-    def _channel(self, topic: str) -> int:
-        cid = self._channels.get(topic)
-        if cid is not None:
-            return cid
-        if topic.startswith(schemas.OBSERVATION_PREFIX):
-            name, schema = schemas.OBSERVATION_SCHEMA
+    def _channel(self, topic: str) -> Any:
+        ch = self._channels.get(topic)
+        if ch is not None:
+            return ch
+        import foxglove
+
+        if topic in fx.FOXGLOVE_TYPES:
+            ch = fx.typed_channel(topic, self._ctx)
         else:
-            name, schema = schemas.CHANNELS[topic]
-        sid = self._schema_ids.get(name)
-        if sid is None:
-            sid = self._w.register_schema(name=name, encoding="jsonschema", data=orjson.dumps(schema))
-            self._schema_ids[name] = sid
-        cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        self._channels[topic] = cid
-        return cid
+            name, schema = (schemas.OBSERVATION_SCHEMA if topic.startswith(schemas.OBSERVATION_PREFIX)
+                            else schemas.CHANNELS[topic])
+            ch = foxglove.Channel(topic, schema=foxglove.Schema(name=name, encoding="jsonschema", data=orjson.dumps(schema)),
+                                  message_encoding="json", context=self._ctx)
+        self._channels[topic] = ch
+        return ch
+
+    def flush(self) -> None:
+        """Close the chunk in progress and write everything to the file."""
+        self._mcap.flush()
+
+    def write_raw(self, topic: str, t: float, data: bytes) -> None:
+        """One JSON-encoded message on a curate ``topic`` at sim time ``t`` seconds; a large
+        one gets a chunk of its own."""
+        large = len(data) >= LARGE_MESSAGE
+        if large:
+            self.flush()
+        self._channel(topic).log(data, log_time=_ns(t))
+        if large:
+            self.flush()
 
     def write(self, topic: str, t: float, message: Mapping[str, Any]) -> None:
-        """One message on ``topic`` at sim time ``t`` seconds."""
-        cid = self._channel(topic)
-        seq = self._seq.get(topic, 0)
-        self._seq[topic] = seq + 1
-        ns = _ns(t)
-        self._w.add_message(cid, log_time=ns, data=orjson.dumps(message, option=_OPTS), publish_time=ns, sequence=seq)
+        """One JSON message on a curate ``topic`` at sim time ``t`` seconds."""
+        self.write_raw(topic, t, orjson.dumps(message, option=_OPTS))
+
+    def write_foxglove(self, topic: str, t: float, message: Any) -> None:
+        """One ``foxglove.messages`` message on a Foxglove-typed ``topic``."""
+        self._channel(topic).log(message, log_time=_ns(t))
+
+    def end_step(self, step: int) -> None:
+        """Close the chunk in progress and write it to the file: the step survives a crash of
+        this process from here on (no fsync: a power cut is not covered)."""
+        self.flush()
+        self.step_ends.append((int(step), self.path.stat().st_size))
 
     # -- episode content ---------------------------------------------------------------
     def mesh(self, visual: str | Path, frame_id: str = "object") -> None:
-        """Attach the object's visual mesh (zstd-compressed: attachments are stored as is) and
-        publish it once on ``/scene`` as a triangle list locked to the object's frame."""
-        import zstandard
-
-        visual = Path(visual)
-        raw = visual.read_bytes()
-        self._w.add_attachment(
-            create_time=0,
-            log_time=0,
-            name=schemas.MESH_ATTACHMENT,
-            media_type="application/zstd",
-            data=zstandard.ZstdCompressor(level=10).compress(raw),
-        )
+        """Publish the object's display mesh once on ``/scene``, in a chunk of its own: a
+        triangle list locked to the object's frame, at most ``display_faces`` triangles. The
+        entity's metadata names the source file, its sha256 and both face counts."""
         if not self._scene:
             return
-        verts, faces = read_obj_mesh(visual)
-        entity = scene_entity(
-            0.0, frame_id, "object", True,
-            metadata=[{"key": "source", "value": visual.name}],
-            triangles=[
-                {
-                    "pose": {"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                    "points": [{"x": x, "y": y, "z": z} for x, y, z in verts.tolist()],
-                    "color": {"r": 0.85, "g": 0.55, "b": 0.2, "a": 1.0},
-                    "colors": [],
-                    "indices": faces.reshape(-1).tolist(),
-                }
-            ],
-        )
-        self.write("/scene", 0.0, {"deletions": [], "entities": [entity]})
+        visual = Path(visual)
+        verts, faces, n_src = fx.display_mesh(visual, self._display_faces)
+        meta = {
+            "source": visual.name,
+            "source_sha256": hashlib.sha256(visual.read_bytes()).hexdigest(),
+            "source_faces": str(n_src),
+            "faces": str(len(faces)),
+            "face_budget": str(self._display_faces),
+        }
+        self.flush()
+        self.write_foxglove("/scene", 0.0, fx.mesh_update(0, verts, faces, frame_id, meta))
+        self.flush()
+
+    def _observation(self, t: float, stamp: dict[str, Any], obs_parts: Mapping[str, Any]) -> None:
+        for name, part in obs_parts.items():
+            a = np.asarray(part)
+            if a.dtype != np.float32:
+                a = a.astype(np.float64)
+            key = str(a.shape).encode() + a.tobytes()
+            if self._last_part.get(name) == key:
+                continue  # unchanged since it was last written: readers carry it forward
+            self._last_part[name] = key
+            self.write(f"{schemas.OBSERVATION_PREFIX}{name}", t, {**stamp, "part": name, "shape": list(a.shape), "data": _flat(a)})
 
     def record(
         self,
@@ -179,7 +206,8 @@ class EpisodeWriter:
         truncated: bool = False,
         pin_tips: Any = None,
     ) -> None:
-        """Everything of one control step (step 0: the state after reset).
+        """Everything of one control step (step 0: the state after reset), then the step's
+        chunk is closed.
 
         Args:
             step: env step index.
@@ -192,12 +220,11 @@ class EpisodeWriter:
             pin_tips: (n_pins, 3) pin tip centres in the world frame, for the Foxglove scene.
         """
         stamp = {"step": int(step), "t": float(t)}
-        for name, part in obs_parts.items():
-            a = np.asarray(part, dtype=np.float64)
-            self.write(f"{schemas.OBSERVATION_PREFIX}{name}", t, {**stamp, "part": name, "shape": list(a.shape), "data": a.reshape(-1).tolist()})
+        self._observation(t, stamp, obs_parts)
         if action is not None:
-            a = np.asarray(action, dtype=np.float64).reshape(-1)
-            self.write("/action", t, {**stamp, "action": a.tolist(), "pin_targets_m": a[:-2].tolist(), "chi1": float(a[-2]), "chi2": float(a[-1])})
+            a = np.asarray(action)
+            a = a.reshape(-1) if a.dtype == np.float32 else a.astype(np.float64).reshape(-1)
+            self.write("/action", t, {**stamp, "action": _flat(a), "pin_targets_m": _flat(a[:-2]), "chi1": float(a[-2]), "chi2": float(a[-1])})
         if reward is not None:
             self._return += float(reward)
             self.write("/reward", t, {
@@ -207,36 +234,21 @@ class EpisodeWriter:
                 "r_effici": float(info.get("r_effici", 0.0)),
                 "return": self._return,
             })
-        self.write("/pins", t, {**stamp, "extensions_m": _floats(snapshot.get("pin_extensions", [])), "targets_m": _floats(snapshot.get("pin_targets", []))})
-        contacts = [
-            {
-                "pin": int(c.get("pin", -1)),
-                "position": _floats(c["position"]),
-                "normal": _floats(c["normal"]),
-                "force": float(c.get("force", 0.0)),
-                "distance": float(c.get("distance", 0.0)),
-            }
-            for c in snapshot.get("contacts", [])
-        ]
-        self.write("/contacts", t, {**stamp, "contacts": contacts})
+        self.write("/pins", t, {**stamp, "extensions_m": _f32(snapshot.get("pin_extensions", [])), "targets_m": _f32(snapshot.get("pin_targets", []))})
+        self.write("/contacts", t, {**stamp, "contacts": [_contact(c) for c in snapshot.get("contacts", [])]})
         op, oq = _pose(snapshot["object_pose"])
         gp, gq = _pose(snapshot["gripper_pose"])
         self.write("/object/pose", t, {**stamp, "position": op, "quaternion": oq})
         self.write("/gripper/pose", t, {**stamp, "position": gp, "quaternion": gq})
-        info_msg = {**stamp, "terminated": bool(terminated), "truncated": bool(truncated)}
-        for k in ("stage", "object_id", "dataset", "mode", "lifted", "success", "Q1", "T_grasp", "T_lift", "penetration_m", "pin_movement_m", "r_grasp", "r_effici"):
-            if k in info:
-                v = info[k]
-                info_msg[k] = v if isinstance(v, (str, bool)) or v is None else float(v)
-        info_msg.setdefault("stage", str(snapshot.get("stage", "")))
-        info_msg.setdefault("object_id", "")
-        self.write("/info", t, info_msg)
+        self.write("/info", t, _info(stamp, info, snapshot, terminated, truncated))
         self._tf(t, op, oq, gp, gq)
         if self._scene and pin_tips is not None:
             self._pins(t, np.asarray(pin_tips, dtype=np.float64).reshape(-1, 3), gp, gq)
+        self.end_step(step)
 
     def motion(self, step: int, t: float, snapshot: Mapping[str, Any]) -> None:
         """Poses between control steps: ``/motion`` and ``/tf``, so Foxglove plays the lift.
+        They belong to the step in progress, and its chunk.
 
         Args:
             step: the control step in progress.
@@ -249,53 +261,60 @@ class EpisodeWriter:
         self.write("/motion", t, {
             "step": int(step), "t": float(t), "object_position": op, "object_quaternion": oq,
             "gripper_position": gp, "gripper_quaternion": gq,
-            "pin_extensions_m": _floats(snapshot.get("pin_extensions", [])),
+            "pin_extensions_m": _f32(snapshot.get("pin_extensions", [])),
         })
         self._tf(t, op, oq, gp, gq)
 
     def _tf(self, t: float, op: list[float], oq: list[float], gp: list[float], gq: list[float]) -> None:
-        def tf(child: str, p: list[float], q: list[float]) -> dict[str, Any]:
-            return {
-                "timestamp": _stamp(t),
-                "parent_frame_id": "world",
-                "child_frame_id": child,
-                "translation": {"x": p[0], "y": p[1], "z": p[2]},
-                "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
-            }
-
-        self.write("/tf", t, {"transforms": [tf("object", op, oq), tf("gripper", gp, gq)]})
+        self.write_foxglove("/tf", t, fx.frame_transforms(_ns(t), {"object": (op, oq), "gripper": (gp, gq)}))
 
     def _pins(self, t: float, tips: np.ndarray, gp: list[float], gq: list[float]) -> None:
-        # In the gripper's frame and locked to it, so the pins ride along with /tf during the
-        # lift, between the control steps that update them.
         from scipy.spatial.transform import Rotation
 
         tips = (tips - np.asarray(gp)) @ Rotation.from_quat(gq).as_matrix()
-        d = 2 * PIN_TIP_RADIUS_M
-        spheres = [
-            {
-                "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                "size": {"x": d, "y": d, "z": d},
-                "color": {"r": 0.6, "g": 0.65, "b": 0.75, "a": 1.0},
-            }
-            for x, y, z in tips.tolist()
-        ]
-        entity = scene_entity(t, "gripper", "pins", True, spheres=spheres)
-        self.write("/scene", t, {"deletions": [], "entities": [entity]})
+        self.write_foxglove("/scene", t, fx.pins_update(_ns(t), tips))
 
     def result(self, result: Mapping[str, Any], t: float) -> None:
-        """The episode's result record (``curate.metrics.episode_result``)."""
+        """The episode's result record (``curate.metrics.episode_result``), flushed at once."""
         self.write("/episode/result", t, dict(result))
+        self.flush()
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
-        self._w.finish()
-        self._fh.close()
+        self._mcap.close()
+        for ch in self._channels.values():
+            ch.close()
 
     def __enter__(self) -> EpisodeWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+_INFO_KEYS = ("stage", "object_id", "dataset", "mode", "lifted", "success", "Q1", "T_grasp", "T_lift",
+              "penetration_m", "pin_movement_m", "r_grasp", "r_effici")
+
+
+def _info(stamp: dict[str, Any], info: Mapping[str, Any], snapshot: Mapping[str, Any], terminated: bool, truncated: bool) -> dict[str, Any]:
+    msg = {**stamp, "terminated": bool(terminated), "truncated": bool(truncated)}
+    for k in _INFO_KEYS:
+        if k in info:
+            v = info[k]
+            msg[k] = v if isinstance(v, (str, bool)) or v is None else float(v)
+    msg.setdefault("stage", str(snapshot.get("stage", "")))
+    msg.setdefault("object_id", "")
+    return msg
+
+
+def _contact(c: Mapping[str, Any]) -> dict[str, Any]:
+    # float32: 30 nm at the 0.3 m lift height, far below contact resolution.
+    return {
+        "pin": int(c.get("pin", -1)),
+        "position": _f32(c["position"]),
+        "normal": _f32(c["normal"]),
+        "force": np.float32(c.get("force", 0.0)),
+        "distance": np.float32(c.get("distance", 0.0)),
+    }
