@@ -60,7 +60,8 @@ class Task:
     mode: str
     """Env mode: gtl | gwl | chi1_0 | chi1_1."""
     policy: str = "sac"
-    """``sac`` (the stochastic actor) or ``scripted:<strategy>``."""
+    """``sac`` (the stochastic actor), ``sac-mean``, ``scripted:<strategy>``, or a pin baseline
+    by name (``passive``)."""
     version: int = 0
     """Weights version the episode needs at least (sac only)."""
     log: bool = False
@@ -134,8 +135,13 @@ class Runner:
             self._load(task.version)
             policy: Any = SACPolicy(self.actor, deterministic=task.policy == "sac-mean", encoder=self.encoder,
                                     encoder_points=self.spec.encoder_points)
-        else:
+        elif task.policy.startswith("scripted:"):
             policy = ScriptedPolicy(task.policy.split(":", 1)[1])
+        else:
+            from curate.baselines import get_policy
+
+            # A pin baseline by name (validation measures "passive" on the same episodes).
+            policy = get_policy(task.policy)
         obs_l, next_l, act_l, infos = [], [], [], []
 
         def on_step(obs, action, reward, next_obs, terminated, info):

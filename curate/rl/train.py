@@ -322,7 +322,7 @@ class Trainer:
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
             if self.progress.passive_val is None and self.val_ids:
-                self.progress.passive_val = self.validate(policy="scripted:all-1")["S"]
+                self.progress.passive_val = self.validate(policy="passive")["S"]
             budgets = self.budgets()
             for stage in self.stages():
                 # A finished stage reopens when a resume asks for more steps than it ran.
