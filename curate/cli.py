@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gallery": ("curate.sets.gallery", "write a static HTML gallery of a manifest"),
     "diff": ("curate.sets.diff", "compare two manifests; exit 1 when they differ"),
     "eval": ("curate.eval", "run a policy over a manifest split and print the paper's table"),
+    "export": ("curate.export.cli", "write a manifest's objects and the grippers for MuJoCo: export mjcf MANIFEST --out DIR"),
     "compare": ("curate.compare", "pair two eval tables episode by episode: wins, McNemar p, S difference"),
     "train": ("curate.rl.train", "train a pin-pression policy with SAC on a manifest's train split (the paper's curriculum)"),
     "logs": ("curate.episodes.cli", "inspect, score, replay, analyse and recover MCAP episode logs"),

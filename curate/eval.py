@@ -539,6 +539,9 @@ def run_eval(args: argparse.Namespace) -> int:
     backend = backend_from_args(args)
     workers = args.workers or (backend.workers(None) if backend.is_ray else 1)
     mname = Path(args.manifest).name.split(".")[0]
+    if getattr(args, "engine", "pybullet") != "pybullet":
+        # A MuJoCo run must not overwrite the PyBullet run's default log folder.
+        mname = f"{mname}-{args.engine}"
     name = run_name(policies[0] if len(policies) == 1 else "+".join(policies), args.split, args.seed,
                     manifest=mname)
     log_dir = Path(args.log_dir) if args.log_dir else Path("logs") / name

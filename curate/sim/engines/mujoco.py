@@ -46,8 +46,10 @@ class MujocoConfig:
     """Object contact dimensionality: 3 sliding, 4 + torsional, 6 + rolling."""
     multiccd: bool = False
     """Multiple contact points for convex-convex contacts (flat jaw on flat hull faces)."""
-    solref: tuple[float, float] = (0.02, 1.0)
-    """Contact solref (time constant s, damping ratio) of object contacts; MuJoCo's default."""
+    solref: tuple[float, float] = (0.005, 1.0)
+    """Contact solref (time constant s, damping ratio) of object contacts. MuJoCo's default
+    0.02 s lets 0.5 N pins and 8 N jaws sink 2-7 mm into 50 g objects (measured); keep the
+    time constant at least twice the time step."""
     solimp: tuple[float, float, float] = (0.9, 0.95, 0.001)
     """Contact solimp (dmin, dmax, width m) of object contacts; MuJoCo's default."""
     drive_stiffness_m: float = 0.0005
@@ -160,7 +162,7 @@ class MujocoEngine:
 
         hulls = hull_paths(entry, manifest_path)
         key = (entry.get("id"), tuple(hulls), spec, float(drive_force_n), repr(asdict(physics)),
-               tuple(asdict(self.cfg).items()),
+               repr(asdict(self.cfg)),
                repr((entry.get("mass_kg"), entry.get("com"), entry.get("inertia"))))
         m = self._models.get(key)
         if m is None:

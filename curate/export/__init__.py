@@ -1,0 +1,1 @@
+"""Exports of curated object sets for other simulators (``curate export``)."""
