@@ -34,6 +34,12 @@ _Y_UP_TO_Z_UP = np.array(
 )
 
 
+# Largest coordinate (m) a mesh may have. trimesh merges vertices by rounding them to 1e-8 in
+# int64, which overflows past ~9e10 and merges everything into one point; no real object comes
+# near this, a corrupt file's coordinates (float32's 3.4e38) can.
+_MAX_COORD_M = 1e9
+
+
 def _fail(path: Path, reason: str) -> StageError:
     return StageError("load", f"{path}: {reason}")
 
@@ -82,6 +88,13 @@ def _check_binary_stl(path: Path) -> None:
         raise _fail(
             path,
             f"truncated binary STL: header says {count} triangles ({expected} bytes), file has {size}",
+        )
+    if size > expected and (size - 84) % 50 == 0 and not ascii_like:
+        # trimesh reads such a file as an empty ASCII one; say what is wrong instead.
+        raise _fail(
+            path,
+            f"binary STL triangle count disagrees with its size: header says {count}, "
+            f"the file holds {(size - 84) // 50}",
         )
 
 
@@ -147,8 +160,10 @@ def _read_trimesh(path: Path, file_type: str) -> tuple[np.ndarray, np.ndarray, i
         offset += len(v)
     if not faces:
         what = type(loaded).__name__
+        declared = declared_faces(path)
+        lie = f"; the header declares {declared} faces: truncated, or the header lies" if declared else ""
         raise _fail(
-            path, f"no triangle faces ({what} with no mesh geometry: curves, points or empty)"
+            path, f"no triangle faces ({what} with no mesh geometry: curves, points or empty{lie})"
         )
     return np.concatenate(vertices), np.concatenate(faces), len(faces)
 
@@ -266,6 +281,10 @@ def load_mesh(
     extents = vertices.max(axis=0) - vertices.min(axis=0)
     if not extents.max() > 0:
         raise _fail(path, "zero extent (all vertices coincide)")
+    biggest = float(np.abs(vertices).max())
+    if not (np.isfinite(extents).all() and biggest < _MAX_COORD_M):
+        raise _fail(path, f"coordinates near the float limit (largest {biggest:.3g} m, over "
+                          f"{_MAX_COORD_M:.0e} m): cannot be merged or scaled safely")
 
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, validate=False)
     info = {

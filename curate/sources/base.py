@@ -208,7 +208,7 @@ class Ingestor(abc.ABC):
         roots = self.allowed_roots()
         with guard(roots):
             recs = sorted(self.scan(), key=lambda r: r.id)
-        seen: set[str] = set()
+        seen: dict[str, Path] = {}
         out = []
         for r in recs:
             rel = r.rel_path or r.path.name
@@ -222,8 +222,10 @@ class Ingestor(abc.ABC):
                 continue
             r = dataclasses.replace(r, roots=tuple(roots))
             if r.id in seen:
-                raise ValueError(f"{self.NAME}: duplicate record id {r.id!r} ({r.path})")
-            seen.add(r.id)
+                # Two files of one layout claim one id: the first (in path order) keeps it.
+                self.skip(r.path, f"duplicate record id {r.id!r}: already taken by {seen[r.id]}")
+                continue
+            seen[r.id] = r.path
             out.append(r)
         if limit > 0:
             out = out[:limit]

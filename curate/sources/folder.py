@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -12,6 +13,32 @@ from curate.sources.registry import register
 
 _MTLLIB = re.compile(rb"^\s*mtllib\s+(.+?)\s*$", re.M)
 _MAP = re.compile(rb"^\s*(?:map_\w+|bump|disp|decal|norm)\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", re.M)
+
+
+def obj_missing_references(path: Path) -> list[str]:
+    """The MTL libraries and texture maps an OBJ names that do not exist, as written in it.
+
+    The mesh still loads (geometry needs neither); the names are recorded so a user can see
+    what the download lacks.
+    """
+    out: list[str] = []
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return out
+    for m in _MTLLIB.findall(data):
+        name = m.decode("utf-8", "replace")
+        mtl = path.parent / name
+        if not mtl.is_file():
+            out.append(name)
+            continue
+        try:
+            mdata = mtl.read_bytes()
+        except OSError:
+            continue
+        out += [t.decode("utf-8", "replace") for t in _MAP.findall(mdata)
+                if not (mtl.parent / t.decode("utf-8", "replace")).is_file()]
+    return out
 
 
 def obj_references(path: Path) -> list[Path]:
@@ -69,16 +96,26 @@ class FolderIngestor(Ingestor):
         up = str(self.options.get("up_axis", "z"))
         dataset = str(self.options.get("dataset", "folder"))
         found = 0
-        for p in sorted(root.rglob("*")):
-            if not p.is_file():
-                continue
+        paths = sorted(root.rglob("*"))
+        # x.stl beside x.obj: both are kept, their ids then carry the extension.
+        stems = Counter(q.with_suffix("").as_posix() for q in paths if q.suffix.lower() in MESH_EXTENSIONS)
+        for p in paths:
             if p.suffix.lower() not in MESH_EXTENSIONS or p.suffix.lower() == ".npz":
+                continue
+            if not p.is_file():
+                if p.is_dir() and not p.is_symlink():
+                    self.skip(p, "a directory named like a mesh file, not a mesh")
+                elif p.is_symlink() and not p.exists():
+                    self.skip(p, "a broken link")
                 continue
             found += 1
             rel = p.relative_to(root).as_posix()
-            files = tuple(obj_references(p)) if p.suffix.lower() == ".obj" else ()
+            is_obj = p.suffix.lower() == ".obj"
+            files = tuple(obj_references(p)) if is_obj else ()
+            missing = obj_missing_references(p) if is_obj else []
+            local = rel if stems[p.with_suffix("").as_posix()] > 1 else rel.rsplit(".", 1)[0]
             yield SourceRecord(
-                id=f"{dataset}/{rel.rsplit('.', 1)[0]}",
+                id=f"{dataset}/{local}",
                 name=p.stem,
                 dataset=dataset,
                 path=p.resolve(),
@@ -87,6 +124,7 @@ class FolderIngestor(Ingestor):
                 up_axis=up,
                 license=str(self.options.get("license", "unknown")),
                 category=self.options.get("category"),
+                metadata={"missing_files": missing} if missing else {},
                 rel_path=rel,
             )
         if not found:
