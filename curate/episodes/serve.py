@@ -24,6 +24,9 @@ from typing import Any
 
 GAP_NS = 1_000_000_000
 """Time between the end of one log and the start of the next."""
+DRAIN_S = 1.0
+"""With ``--once``, how long the server stays up after the last message: it sends from a
+queue, and stopping at once can drop the last messages."""
 
 
 @dataclass
@@ -163,6 +166,8 @@ def serve(
             sent += _play(logs, channels, server, listener, speed, stop)
             if not loop or stop.is_set():
                 break
+        if once:
+            stop.wait(DRAIN_S)
         while not once and not stop.wait(0.2):
             pass
     except KeyboardInterrupt:
