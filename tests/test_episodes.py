@@ -98,6 +98,11 @@ def test_plain_reader_reads_every_channel(synthetic_log):
     assert read_metadata(synthetic_log)["env_config"] == {"grid": 4}
 
 
+def test_same_episode_same_bytes(tmp_path, synthetic_log, box_obj):
+    again = write_synthetic(tmp_path / "again.mcap", box_obj)
+    assert again.read_bytes() == synthetic_log.read_bytes()
+
+
 def test_json_messages_follow_their_schemas(synthetic_log):
     jsonschema = pytest.importorskip("jsonschema")
     n = 0
