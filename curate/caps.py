@@ -95,9 +95,37 @@ def time_cap(seconds: float) -> Iterator[None]:
         t.join()
 
 
+# Imported by the stages on first use; mapped before the memory cap, so that the cap measures
+# the object and not the libraries (a shared library that cannot be mapped is an ImportError).
+PRELOAD = ("trimesh", "scipy.spatial", "open3d", "manifold3d", "pybullet")
+
+
+def preload() -> None:
+    """Import the stages' native libraries now (a no-op once done)."""
+    import importlib
+
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass
+
+
+def is_out_of_memory(e: BaseException) -> bool:
+    """Whether ``e`` is an allocation refused under the address-space cap: a ``MemoryError``,
+    or a library or thread that could not be mapped."""
+    if isinstance(e, MemoryError):
+        return True
+    text = str(e)
+    return isinstance(e, (ImportError, OSError, RuntimeError)) and any(
+        w in text for w in ("failed to map segment", "Cannot allocate memory", "can't start new thread", "bad_alloc"))
+
+
 @contextlib.contextmanager
 def object_caps(limits: LimitsConfig) -> Iterator[int | None]:
     """Both caps of ``limits`` around one object; yields the memory limit in bytes or None."""
+    if limits.max_memory_mb > 0:
+        preload()
     with time_cap(float(limits.object_timeout_s)), memory_cap(int(limits.max_memory_mb)) as mem:
         yield mem
 

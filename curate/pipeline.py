@@ -169,7 +169,7 @@ def run_stages(
     """Run every stage for ``record``, writing files into ``outdir``. Returns the result dict."""
     import numpy as np
 
-    from curate.caps import ObjectTimeout, child_memory_limit
+    from curate.caps import ObjectTimeout, child_memory_limit, is_out_of_memory
     from curate.mesh.decompose import decompose
     from curate.mesh.descriptors import geometric_descriptors
     from curate.mesh.inertia import mass_properties
@@ -290,11 +290,11 @@ def run_stages(
     except ObjectTimeout:
         cap = recipe.limits.object_timeout_s
         return _cap_rejection(stage, f"{record.path}: over the time cap ([limits] object_timeout_s = {cap:g} s)", times)
-    except MemoryError:
-        cap = recipe.limits.max_memory_mb
-        return _cap_rejection(stage, f"{record.path}: out of memory (the cap is [limits] max_memory_mb = {cap} MiB"
-                                     " over the worker's size)", times)
     except Exception as e:  # noqa: BLE001 - one object's bug must never stop the build
+        if is_out_of_memory(e):
+            cap = recipe.limits.max_memory_mb
+            why = f"the cap is [limits] max_memory_mb = {cap} MiB over the worker's size" if cap else "no cap set"
+            return _cap_rejection(stage, f"{record.path}: out of memory ({why}; {type(e).__name__})", times)
         tb = traceback.format_exc(limit=4)
         return {
             "status": "rejected",
