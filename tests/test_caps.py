@@ -125,8 +125,10 @@ def test_coacd_child_memory_cap_is_a_clear_outcome(monkeypatch):
 
 
 def _spinners(n: int, cpu: int) -> list[subprocess.Popen]:
-    return [subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"])
-            for _ in range(n)]
+    # Each in its own session, like the CoACD child: Linux shares the CPU between sessions
+    # (autogroups) first, so spinners in one session would count as one.
+    return [subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"],
+                             start_new_session=True) for _ in range(n)]
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs CPU affinity (Linux)")
