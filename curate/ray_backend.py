@@ -54,6 +54,7 @@ def connect(address: str | None, workers: int | None) -> int:
         if env:
             kw["runtime_env"] = {"env_vars": env}
         if address:
+            _check_reachable(address)
             kw["address"] = address
         elif workers:
             kw["num_cpus"] = int(workers)
@@ -62,6 +63,21 @@ def connect(address: str | None, workers: int | None) -> int:
         except (ConnectionError, RuntimeError, ValueError) as e:
             raise CurateError(f"--backend ray: could not connect to Ray at {address or 'a new local instance'}: {e}") from e
     return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Fail fast on a ``HOST:PORT`` (or ``ray://HOST:PORT``) nobody answers at: ``ray.init``
+    itself keeps retrying such an address for minutes."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if address == "auto" or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise CurateError(f"--address {address}: no Ray head answers there ({e})") from None
 
 
 def _crash(exc: BaseException) -> bool:

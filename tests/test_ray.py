@@ -103,6 +103,11 @@ def test_backend_choice_is_checked():
         Backend("dask")
     with pytest.raises(CurateError, match="--backend ray"):
         Backend("local", "ray://head:10001")
+    from curate.ray_backend import _check_reachable
+
+    # A closed port fails at once with the address named (ray.init would retry for minutes).
+    with pytest.raises(CurateError, match="127.0.0.1:1: no Ray head answers"):
+        _check_reachable("127.0.0.1:1")
 
 
 def test_worker_with_other_tool_versions_stops_the_build():
