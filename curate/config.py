@@ -144,9 +144,10 @@ class LimitsConfig:
     past it the object is rejected at the stage that was running. Checked between Python
     operations: a native call in progress finishes first (CoACD has its own CPU limit)."""
     max_memory_mb: int = 16384
-    """Address-space limit (``RLIMIT_AS``) of the worker process while it builds one object,
-    and of each CoACD child, in MiB (0 = none); an allocation past it rejects the object.
-    Includes the ~1.5 GiB the libraries map before any mesh is read."""
+    """Address space one object may add to its worker process, in MiB (0 = none): while the
+    object is built, ``RLIMIT_AS`` is the worker's size (libraries already loaded) plus this,
+    and an allocation past it rejects the object. Each CoACD child is capped at this plus
+    1 GiB for its own interpreter."""
 
 
 @dataclass

@@ -70,7 +70,7 @@ path = "meshes"
 [[sources]]
 kind = "ycb"
 path = "ycb"
-extract_dir = "cache"
+extract_dir = "{cache}"
 [limits]
 max_faces = {max_faces}
 [decompose]
@@ -110,7 +110,7 @@ def _no_override() -> tuple[list[str], str | None]:
 def corpus_build(tmp_path_factory):
     base = tmp_path_factory.mktemp("corpus")
     kinds = make_corpus(base)
-    (base / "corpus.toml").write_text(RECIPE.format(max_faces=MAX_FACES))
+    (base / "corpus.toml").write_text(RECIPE.format(max_faces=MAX_FACES, cache=base / "cache"))
     prefix, why_not = _no_override()
     cmd = [*prefix, sys.executable, "-m", "curate.cli", "build", str(base / "corpus.toml"), "--out",
            str(base / "out" / "corpus.manifest.json"), "--store", str(base / "store"), "--workers", "2",
