@@ -8,7 +8,8 @@
 - time: a watchdog thread raises :class:`ObjectTimeout` in the building thread once
   ``object_timeout_s`` of wall-clock time have passed. It is raised at the next Python
   instruction, so a native call in progress finishes first (CoACD, the longest one, runs in a
-  child process with its own CPU-time limit and is killed when this fires).
+  child process with its own CPU-time limit and is killed when this fires). A native call
+  that never returns ends the worker process after a grace period instead.
 
 :class:`ObjectTimeout` derives from ``BaseException`` on purpose: no ``except Exception``
 inside a stage may swallow a timeout and carry on.
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import os
 import threading
 from collections.abc import Iterator
 
@@ -69,21 +71,36 @@ def memory_cap(extra_mb: int) -> Iterator[int | None]:
         resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
+HARD_EXIT_CODE = 70
+"""Exit status of a worker the time cap had to end (see :func:`time_cap`)."""
+
+
 @contextlib.contextmanager
-def time_cap(seconds: float) -> Iterator[None]:
-    """Raise :class:`ObjectTimeout` in this thread after ``seconds`` of wall-clock time."""
+def time_cap(seconds: float, grace_s: float | None = None) -> Iterator[None]:
+    """Raise :class:`ObjectTimeout` in this thread after ``seconds`` of wall-clock time.
+
+    A native call that never returns never sees the exception; if the block is still running
+    ``grace_s`` later (default: a tenth of ``seconds``, at least 30 s), the process exits with
+    ``HARD_EXIT_CODE``, so a stuck object cannot hold its worker forever: the pool sees a dead
+    worker and rejects the object once it has done so twice.
+    """
     if seconds <= 0:
         yield
         return
+    grace = max(30.0, 0.1 * seconds) if grace_s is None else float(grace_s)
     tid = threading.get_ident()
     done = threading.Event()
     fired = threading.Lock()
 
     def watch() -> None:
-        if not done.wait(seconds):
-            with fired:
-                if not done.is_set():
-                    ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(tid), ctypes.py_object(ObjectTimeout))
+        if done.wait(seconds):
+            return
+        with fired:
+            if done.is_set():
+                return
+            ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(tid), ctypes.py_object(ObjectTimeout))
+        if not done.wait(grace):
+            os._exit(HARD_EXIT_CODE)
 
     t = threading.Thread(target=watch, name="curate-object-timeout", daemon=True)
     t.start()

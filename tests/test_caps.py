@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from curate.caps import ObjectTimeout, memory_cap, time_cap
+from curate.caps import HARD_EXIT_CODE, ObjectTimeout, memory_cap, time_cap
 from curate.config import DecomposeConfig
 from curate.mesh import decompose as dec
 from curate.mesh._coacd_worker import FAULT_ENV
@@ -115,6 +115,15 @@ def test_time_cap_interrupts_python_code_and_not_after():
     with time_cap(5.0):
         pass
     time.sleep(0.2)  # a disarmed cap never fires later
+
+
+def test_time_cap_ends_a_process_stuck_in_native_code():
+    # time.sleep is one C call: the timeout exception cannot be delivered inside it.
+    code = "import time\nfrom curate.caps import time_cap\nwith time_cap(0.3, grace_s=0.5):\n    time.sleep(60)\n"
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == HARD_EXIT_CODE, out.stderr[-2000:]
+    assert time.monotonic() - t0 < 30
 
 
 def test_coacd_child_memory_cap_is_a_clear_outcome(monkeypatch):
