@@ -34,6 +34,6 @@ if ((DEV)); then
 else
   quiet_pip .venv/bin/python -m pip install -q --disable-pip-version-check -e .
 fi
-.venv/bin/python -c "import open3d, pybullet, coacd, torch, trimesh, mcap" 2>/dev/null \
+.venv/bin/python -c "import open3d, pybullet, coacd, torch, trimesh, mcap, mujoco" 2>/dev/null \
   || { echo "setup.sh: an installed dependency failed to import" >&2; exit 1; }
 echo "setup.sh: ready (.venv)"
