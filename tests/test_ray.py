@@ -61,8 +61,31 @@ def test_ray_build_equals_local_pool(ray_cluster, tmp_path: Path, capsys):
     assert len(list((tmp_path / "ray" / "store" / "objects").glob("*/*/result.json"))) == 8
 
 
-def test_ray_eval_table_and_logs_equal_local_pool(ray_cluster, tmp_path: Path):
+def test_ray_workers_enforce_the_memory_cap(ray_cluster, tmp_path: Path):
+    """[limits] caps hold inside a Ray worker as in a local one (tests/test_caps.py)."""
+    import trimesh
+
+    from curate.build import build
+    from curate.config import load_recipe
+
+    src = tmp_path / "src"
+    src.mkdir()
+    trimesh.creation.box(extents=(0.04, 0.03, 0.05)).export(src / "box.stl")
+    recipe = tmp_path / "caps.toml"
+    # 2M oversampled surface points need ~1.5 GB: far over a 300 MiB allowance.
+    recipe.write_text(f'name = "caps"\n[[sources]]\nkind = "folder"\npath = "{src}"\n'
+                      "[limits]\nmax_memory_mb = 300\n[pointcloud]\nn_points = 2000000\n")
+    res = build(load_recipe(recipe), out=tmp_path / "m.manifest.json", store=tmp_path / "store",
+                workers=1, backend=Backend("ray"))
+    assert res.manifest["objects"] == []
+    (rej,) = res.manifest["rejected"]
+    assert rej["stage"] == "write" and "out of memory (the cap is [limits] max_memory_mb = 300 MiB" in rej["reason"]
+
+
+def test_ray_eval_table_and_logs_equal_local_pool(ray_cluster, tmp_path: Path, monkeypatch):
     manifest = primitive_manifest(tmp_path / "objects")
+    # The logs name the git commit; one fixed for both runs, should a commit land in between.
+    monkeypatch.setattr("curate.eval.code_version", lambda: "0.1.0+gtest")
     tables = {}
     for name in ("local", "ray"):
         out = tmp_path / name / "table.json"
