@@ -81,9 +81,13 @@ def _kill_and_resume(tmp_path: Path, kills: int) -> None:
 
     run = tmp_path / "run"
     rng = np.random.default_rng(KILL_SEED)
-    killed = 0
-    for _ in range(kills):
-        delay = float(rng.uniform(0.3, 0.9 * wall))
+    killed, upper, runs = 0, 0.9 * wall, 0
+    # Kill moments drawn from the seeded generator over the time a run takes. A run that ends
+    # before its moment (later runs have less left to do) narrows the range to what is left.
+    while killed < kills and runs < 4 * kills:
+        runs += 1
+        delay = float(rng.uniform(0.3, max(upper, 0.6)))
+        t0 = time.monotonic()
         proc = subprocess.Popen(_cmd(src, run / "m.manifest.json", run / "store"), env=ENV,
                                 start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
@@ -94,8 +98,9 @@ def _kill_and_resume(tmp_path: Path, kills: int) -> None:
             killed += 1
         else:
             assert proc.returncode == 0
+            upper = min(upper, 0.9 * (time.monotonic() - t0))
         _assert_store_sound(run / "store")
-    assert killed >= kills // 2, f"only {killed} of {kills} runs were still going when killed"
+    assert killed == kills, f"only {killed} of {runs} runs were still going when killed"
     _run(_cmd(src, run / "m.manifest.json", run / "store", workers=2))
     assert (run / "m.manifest.json").read_bytes() == (ref / "m.manifest.json").read_bytes()
 
