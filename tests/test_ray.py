@@ -61,6 +61,40 @@ def test_ray_build_equals_local_pool(ray_cluster, tmp_path: Path, capsys):
     assert len(list((tmp_path / "ray" / "store" / "objects").glob("*/*/result.json"))) == 8
 
 
+def _die_on_box(task, recipe, store_root, tools):
+    """A pipeline task whose worker process dies on the box (as a segfault would)."""
+    import os
+
+    from curate.backends import _run_task
+
+    if task.record.id.endswith("/box"):
+        os._exit(3)
+    return _run_task(task, recipe, store_root)
+
+
+def test_ray_object_that_kills_its_worker_twice_is_rejected(ray_cluster, tmp_path: Path, monkeypatch):
+    import sys
+
+    from curate import ray_backend
+    from curate.build import build
+    from curate.config import recipe_from_dict
+
+    # Sent by value: Ray's workers cannot import this test module.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    monkeypatch.setattr(ray_backend, "_pipeline_task", _die_on_box)
+    try:
+        src = write_primitives(tmp_path / "src")
+        recipe = recipe_from_dict({"name": "die", "sources": [{"kind": "folder", "path": str(src), "units": "m"}]})
+        res = build(recipe, out=tmp_path / "m.manifest.json", store=tmp_path / "store", workers=2,
+                    backend=Backend("ray"))
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+    assert sorted(o["id"] for o in res.manifest["objects"]) == ["folder/coin", "folder/cylinder", "folder/wedge"]
+    (rej,) = res.manifest["rejected"]
+    assert rej["id"] == "folder/box" and rej["stage"] == "worker"
+    assert rej["reason"].endswith("box.stl: the worker process died twice processing this object")
+
+
 def test_ray_workers_enforce_the_memory_cap(ray_cluster, tmp_path: Path):
     """[limits] caps hold inside a Ray worker as in a local one (tests/test_caps.py)."""
     import trimesh
