@@ -91,6 +91,24 @@ def test_dropped_object_rests_without_drifting(manifest):
     env.close()
 
 
+def test_built_objects_dropped_come_to_rest(small_manifest):
+    # The pipeline's objects (CoACD hulls, stable poses found on PyBullet) dropped 2 cm from
+    # their resting pose settle back onto it on MuJoCo.
+    env = PinPressionEnv(small_manifest, split="all", engine="mujoco")
+    for oid in env.object_ids:
+        env.reset(seed=0, options={"object": oid})
+        e = env._engine
+        p0, q0 = e.object_pose()
+        e.data.qpos[e._obj_q + 2] += 0.02
+        mujoco.mj_forward(e.model, e.data)
+        for _ in range(2 * env.config.physics_hz):
+            e.step()
+        p, q = e.object_pose()
+        assert np.hypot(*(p - p0)[:2]) < 0.002 and abs(p[2] - p0[2]) < 0.001, oid
+        assert 2 * np.degrees(np.arccos(min(1.0, abs(float(np.dot(q, q0)))))) < 5.0, oid
+    env.close()
+
+
 def test_check_env_on_mujoco(manifest):
     from gymnasium.utils.env_checker import check_env
 
