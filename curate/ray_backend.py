@@ -20,12 +20,15 @@ cluster these paths must be the same on every node (docs/cluster.md).
 
 from __future__ import annotations
 
+import logging
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from curate.errors import CurateError
+
+log = logging.getLogger(__name__)
 
 
 def _ray() -> Any:
@@ -193,6 +196,13 @@ class ActorQueue:
     def __init__(self, cls: type, args: list[tuple]):
         ray = _ray()
         self._ray = ray
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        if len(args) > cpus:
+            # Each actor holds a CPU for its life: an actor past the cluster's CPUs would never
+            # start, and the items handed to it would never come back.
+            log.warning("%d Ray actors asked for, but the cluster has %d CPUs: starting %d",
+                        len(args), cpus, cpus)
+            args = args[:max(1, cpus)]
         actor_cls = ray.remote(num_cpus=1, max_restarts=0)(cls)
         self.actors = [actor_cls.remote(*a) for a in args]
         self.free = deque(range(len(self.actors)))

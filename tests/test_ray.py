@@ -174,3 +174,12 @@ def test_worker_with_other_tool_versions_stops_the_build():
     check_tools(tool_versions())
     with pytest.raises(CurateError, match=r"trimesh .* here, 0\.0 on the driver"):
         check_tools({**tool_versions(), "trimesh": "0.0"})
+
+
+def test_more_actors_than_cpus_still_finish(ray_cluster, caplog):
+    from curate.backends import map_unordered
+
+    # 4 actors asked on 2 CPUs: an actor that can never start would hold its items forever.
+    out = list(map_unordered(abs, [-1, -2, -3, -4, -5], 4, backend=Backend("ray")))
+    assert sorted(out) == [1, 2, 3, 4, 5]
+    assert "4 Ray actors asked for, but the cluster has 2 CPUs" in caplog.text
