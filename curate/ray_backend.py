@@ -1,7 +1,8 @@
 """The Ray backend: the same per-object, per-episode and rollout work, on a Ray cluster.
 
-Only :mod:`curate.backends` calls into this module (it picks the backend); ``ray`` is imported
-inside functions, so curate runs without the ``curate[ray]`` extra until a user asks for Ray.
+:mod:`curate.backends` picks the backend and is the only caller (``curate.rl.rollout`` just
+catches :class:`ActorError`); ``ray`` is imported inside functions, so curate runs without the
+``curate[ray]`` extra until a user asks for Ray.
 
 - :func:`connect` joins the cluster at ``address`` (``auto``, ``ray://HOST:10001``, ``HOST:6379``),
   or, with no address, an instance this process already started, else starts a local one. The
