@@ -168,3 +168,17 @@ def test_engines_agree_on_box_and_cylinder(manifest, policy):
         if policy == "passive":
             # The rays hit the same object points (a pushed cylinder also turns: jaws only).
             assert np.abs(oa["pin_hit_object"] - ob["pin_hit_object"]).max() < 0.005, oid
+
+
+def test_mujoco_episodes_are_deterministic(manifest):
+    # The model is cached between episodes but every episode gets fresh MjData: the same
+    # seed gives the same episode, in the same env or a new one.
+    runs = []
+    for k in (2, 1):
+        env = PinPressionEnv(manifest, engine="mujoco")
+        for _ in range(k):
+            infos, rewards, obs = simkit.run_episode(env, get_policy("random"), seed=3, object_id="simkit/box")
+            runs.append((rewards, obs))
+        env.close()
+    for rewards, obs in runs[1:]:
+        assert rewards == runs[0][0] and np.array_equal(obs, runs[0][1])
