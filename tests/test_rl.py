@@ -232,14 +232,15 @@ def test_ablations_are_the_paper_rows():
     assert torch.equal(a(obs)[0], a(obs2)[0])                # the pins are invisible without f
 
 
-def test_scripted_all1_is_passive(small_manifest: Path):
+def test_scripted_all1_is_passive_1step(small_manifest: Path):
+    """scripted:all-1 is the first, one-step passive baseline (``passive-1step``)."""
     from curate.baselines import get_policy
     from curate.sim.env import PinPressionEnv
 
     env = PinPressionEnv(small_manifest, split="all")
     obs, _ = env.reset(seed=0)
     env.close()
-    assert np.array_equal(get_policy("scripted:all-1").act(obs), get_policy("passive").act(obs))
+    assert np.array_equal(get_policy("scripted:all-1").act(obs), get_policy("passive-1step").act(obs))
 
 
 def test_resume_from_committed_files_alone(tiny_run, tmp_path: Path):

@@ -205,7 +205,7 @@ def test_other_grids(manifest, grid):
     assert e.action_space.shape == (n + 2,)
     obs, _ = e.reset(seed=0)
     assert obs.shape == (observation_size(grid),) == e.observation_space.shape
-    obs, _, term, _, info = e.step(get_policy("passive").act(obs))
+    obs, _, term, _, info = e.step(get_policy("passive-1step").act(obs))
     assert term and np.array_equal(e.split_observation(obs)["pin_onehot"], np.eye(n))
     if grid == 5:
         assert info["success"]

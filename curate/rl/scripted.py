@@ -36,7 +36,7 @@ class Strategy:
 
 
 STRATEGIES: dict[str, Strategy] = {s.name: s for s in (
-    Strategy("all-1", ground_steps=1),          # the passive baseline
+    Strategy("all-1", ground_steps=1),          # the one-step passive baseline (passive-1step)
     Strategy("all-2", ground_steps=2),
     Strategy("all-3", ground_steps=3),
     Strategy("bottom1-2", rows=(0,), ground_steps=2),
