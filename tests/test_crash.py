@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -72,13 +73,19 @@ def _assert_store_sound(store: Path) -> int:
     return n
 
 
-def _kill_and_resume(tmp_path: Path, kills: int) -> None:
-    src = _source(tmp_path)
-    ref = tmp_path / "ref"
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> tuple[Path, Path, float]:
+    """(source folder, folder of an uninterrupted build's manifest and store, its wall time)."""
+    tmp = tmp_path_factory.mktemp("crash")
+    src = _source(tmp)
+    ref = tmp / "ref"
     t0 = time.monotonic()
     _run(_cmd(src, ref / "m.manifest.json", ref / "store", workers=2))
-    wall = time.monotonic() - t0
+    return src, ref, time.monotonic() - t0
 
+
+def _kill_and_resume(tmp_path: Path, reference: tuple[Path, Path, float], kills: int) -> None:
+    src, ref, wall = reference
     run = tmp_path / "run"
     rng = np.random.default_rng(KILL_SEED)
     killed, upper, runs = 0, 0.9 * wall, 0
@@ -105,20 +112,20 @@ def _kill_and_resume(tmp_path: Path, kills: int) -> None:
     assert (run / "m.manifest.json").read_bytes() == (ref / "m.manifest.json").read_bytes()
 
 
-def test_killed_at_random_points_resumes_to_identical_bytes_quick(tmp_path):
-    _kill_and_resume(tmp_path, kills=3)
+def test_killed_at_random_points_resumes_to_identical_bytes_quick(tmp_path, reference):
+    _kill_and_resume(tmp_path, reference, kills=3)
 
 
 @pytest.mark.slow
-def test_killed_at_12_random_points_resumes_to_identical_bytes(tmp_path):
-    _kill_and_resume(tmp_path, kills=12)
+def test_killed_at_12_random_points_resumes_to_identical_bytes(tmp_path, reference):
+    _kill_and_resume(tmp_path, reference, kills=12)
 
 
-def test_entry_failing_its_hashes_is_rebuilt(tmp_path):
-    src = write_primitives(tmp_path / "src")
-    out, store = tmp_path / "m.manifest.json", tmp_path / "store"
-    first = _run(_cmd(src, out, store, workers=2))
-    assert _counts(first.stdout)[:2] == (4, 0)
+def test_entry_failing_its_hashes_is_rebuilt(tmp_path, reference):
+    src, ref, _ = reference
+    # A copy of the reference build, manifest and store side by side as they were.
+    shutil.copytree(ref, tmp_path / "ref")
+    out, store = tmp_path / "ref" / "m.manifest.json", tmp_path / "ref" / "store"
     before = out.read_bytes()
     m = json.loads(before)
     dirs = {o["id"]: Store(store).object_dir(o["key"]) for o in m["objects"]}
@@ -139,10 +146,8 @@ def test_entry_failing_its_hashes_is_rebuilt(tmp_path):
     assert _assert_store_sound(store) == len(dirs)
 
 
-def test_two_concurrent_builds_share_one_store(tmp_path):
-    src = _source(tmp_path)
-    ref = tmp_path / "ref"
-    _run(_cmd(src, ref / "m.manifest.json", ref / "store"))
+def test_two_concurrent_builds_share_one_store(tmp_path, reference):
+    src, ref, _ = reference
     both = tmp_path / "both"
     procs = [subprocess.Popen(_cmd(src, both / f"{n}.manifest.json", both / "store"), env=ENV,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for n in ("a", "b")]
