@@ -439,7 +439,7 @@ def write_sweep(summary: dict[str, Any], path: Path) -> Path:
         s = np.array([t["overall"]["S"] for t in tables], dtype=float)
         ci = np.array([t["overall"].get("S_ci") or (v, v) for t, v in zip(tables, s)], dtype=float)
         ax.errorbar(xi, s, yerr=np.abs(np.stack([s - ci[:, 0], ci[:, 1] - s])), fmt="o-", capsize=3,
-                    label=f"{name} S (%)")
+                    label=f"{Path(name).name if '/' in name else name} S (%)")
     ax.set_xlabel(SWEEPS[summary["sweep"]][2])
     ax.set_ylabel("S (%), 95% Wilson interval")
     ax.set_ylim(0, 100)
