@@ -27,6 +27,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from curate import ray_backend  # noqa: E402
 from curate.backends import Backend, default_workers  # noqa: E402
 from curate.build import build  # noqa: E402
 from curate.config import Recipe, recipe_from_dict  # noqa: E402
@@ -66,7 +67,8 @@ def main() -> int:
         t1, s1, m1 = timed_build(recipe, tmp / "local1", 1, local)
         tw, sw, mw = timed_build(recipe, tmp / "localw", w, local)
         t = time.perf_counter()
-        ray.init(num_cpus=w, include_dashboard=False, log_to_driver=False)
+        # As `curate build --backend ray --workers W` starts it: W CPUs, workers not reniced.
+        ray_backend.connect(None, w)
         t_start = time.perf_counter() - t
         try:
             tr, sr, mr = timed_build(recipe, tmp / "ray", w, on_ray)

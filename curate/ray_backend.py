@@ -60,8 +60,13 @@ def connect(address: str | None, workers: int | None) -> int:
         if address:
             _check_reachable(address)
             kw["address"] = address
-        elif workers:
-            kw["num_cpus"] = int(workers)
+        else:
+            # Ray renices its workers by +15 by default, so on a machine shared with other
+            # work they starve (measured: a 12-object build 9x slower than the process pool);
+            # workers of a local instance run at the driver's niceness, as the pool's do.
+            kw["_system_config"] = {"worker_niceness": 0}
+            if workers:
+                kw["num_cpus"] = int(workers)
         try:
             ray.init(**kw)
         except (ConnectionError, RuntimeError, ValueError) as e:
