@@ -43,8 +43,38 @@ class Task:
 _status_queue: Any = None
 
 
+def die_with_parent() -> None:
+    """Make this process get SIGKILL when its parent dies (Linux ``PR_SET_PDEATHSIG``).
+
+    A build or eval killed with SIGTERM (``pkill -f "curate build"``) runs no cleanup, so
+    without this its spawned pool workers live on as orphans of PID 1, building and starting
+    CoACD children. Their CoACD children already die with them (``_coacd_worker``). A no-op
+    where prctl is missing.
+    """
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _init_with_parent(initializer: Callable[..., None] | None, *initargs: Any) -> None:
+    die_with_parent()
+    if initializer is not None:
+        initializer(*initargs)
+
+
 def _init_worker(q: Any) -> None:
     global _status_queue
+    die_with_parent()
     _status_queue = q
     # One OpenMP thread per worker: N workers on N cores, never oversubscribed (CoACD, open3d).
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -229,7 +259,8 @@ def map_unordered(
         return
     # spawn: a forked child would share the parent's PyBullet and OpenMP state.
     ctx = mp.get_context("spawn")
-    with ctx.Pool(max(1, min(workers, len(items))), initializer=initializer, initargs=initargs) as pool:
+    with ctx.Pool(max(1, min(workers, len(items))), initializer=_init_with_parent,
+                  initargs=(initializer, *initargs)) as pool:
         yield from pool.imap_unordered(fn, items)
 
 

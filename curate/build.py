@@ -218,37 +218,13 @@ def _build(recipe, out, st, workers, progress, t0, log_path, Task, run_local) ->
     hashes: dict[str, list[dict[str, str]]] = {}
     results: dict[str, dict[str, Any]] = {}
     cached_ids: set[str] = set()
-    todo = []
-    for rec in records:
-        try:
-            key, h = key_for(rec, recipe)
-        except Exception as e:  # noqa: BLE001 - unreadable source: reject, go on
-            stage, reason = getattr(e, "stage", "load"), getattr(e, "reason", f"{rec.path}: {e}")
-            results[rec.id] = {"status": "rejected", "stage": stage, "reason": reason, "times": {}}
-            continue
-        hashes[rec.id] = h
-        got = st.get(key)
-        if got is not None:
-            results[rec.id] = got
-            cached_ids.add(rec.id)
-        else:
-            todo.append(Task(rec, key))
-
-    bar = _Progress(len(records), progress)
-    for _ in range(len(results)):
-        bar.advance()
-    try:
-        for oid, res, was_cached in run_local(todo, recipe, st.root, workers, on_status=bar.status):
-            results[oid] = res
-            if was_cached:
-                cached_ids.add(oid)
-            bar.advance()
-            if res["status"] == "ok":
-                log.info("built %s (%s)", oid, res.get("key", "")[:12])
-            else:
-                log.info("rejected %s at %s: %s", oid, res["stage"], res["reason"])
-    finally:
-        bar.close()
+    _run_round(records, recipe, st, workers, progress, Task, run_local, hashes, results, cached_ids)
+    records, part_of = _split_records(records, results)
+    if part_of:
+        # Meshes of several separate parts (``[repair] parts = "split"``): one object per part.
+        log.info("%d part records from %d split meshes", len(part_of), len(set(part_of.values())))
+        _run_round([r for r in records if r.id in part_of], recipe, st, workers, progress, Task,
+                   run_local, hashes, results, cached_ids)
 
     objects, stage_times = [], defaultdict(float)
     for rec in records:
@@ -258,6 +234,9 @@ def _build(recipe, out, st, workers, progress, t0, log_path, Task, run_local) ->
                 stage_times[k] += v
         if res["status"] == "ok":
             objects.append(_entry_from_result(rec, hashes[rec.id], res, st, out))
+            if rec.id in part_of:
+                src, count = part_of[rec.id]
+                objects[-1]["part"] = {"of": src, "index": rec.part, "count": count}
         else:
             rejected.append({"id": rec.id, "path": str(rec.path), "stage": res["stage"], "reason": res["reason"]})
 
@@ -303,6 +282,65 @@ def _build(recipe, out, st, workers, progress, t0, log_path, Task, run_local) ->
     }
     log.info("summary %s", summary)
     return BuildResult(out, written, summary)
+
+
+def _run_round(records, recipe, st, workers, progress, Task, run_local, hashes, results,  # noqa: ANN001
+               cached_ids) -> None:  # noqa: ANN001
+    """Key, look up and build ``records``, filling ``hashes``, ``results`` and ``cached_ids``."""
+    todo = []
+    for rec in records:
+        try:
+            key, h = key_for(rec, recipe)
+        except Exception as e:  # noqa: BLE001 - unreadable source: reject, go on
+            stage, reason = getattr(e, "stage", "load"), getattr(e, "reason", f"{rec.path}: {e}")
+            results[rec.id] = {"status": "rejected", "stage": stage, "reason": reason, "times": {}}
+            continue
+        hashes[rec.id] = h
+        got = st.get(key)
+        if got is not None:
+            results[rec.id] = got
+            cached_ids.add(rec.id)
+        else:
+            todo.append(Task(rec, key))
+
+    bar = _Progress(len(records), progress)
+    for _ in range(len(records) - len(todo)):
+        bar.advance()
+    try:
+        for oid, res, was_cached in run_local(todo, recipe, st.root, workers, on_status=bar.status):
+            results[oid] = res
+            if was_cached:
+                cached_ids.add(oid)
+            bar.advance()
+            if res["status"] == "ok":
+                log.info("built %s (%s)", oid, res.get("key", "")[:12])
+            elif res["status"] == "split":
+                log.info("split %s into %d parts", oid, res["parts"])
+            else:
+                log.info("rejected %s at %s: %s", oid, res["stage"], res["reason"])
+    finally:
+        bar.close()
+
+
+def _split_records(records: list[SourceRecord], results: dict[str, dict[str, Any]]
+                   ) -> tuple[list[SourceRecord], dict[str, tuple[str, int]]]:
+    """Records with every split mesh replaced by one record per part, ids ``<id>#<k>``.
+
+    Returns (records in order, part id -> (source id, part count)).
+    """
+    out: list[SourceRecord] = []
+    part_of: dict[str, tuple[str, int]] = {}
+    for rec in records:
+        res = results.get(rec.id, {})
+        if res.get("status") != "split":
+            out.append(rec)
+            continue
+        n = int(res["parts"])
+        for k in range(1, n + 1):
+            p = dataclasses.replace(rec, id=f"{rec.id}#{k}", name=f"{rec.name}#{k}", part=k)
+            part_of[p.id] = (rec.id, n)
+            out.append(p)
+    return out, part_of
 
 
 def format_build_summary(s: dict[str, Any]) -> str:

@@ -91,6 +91,20 @@ class RepairConfig:
     """Voxel size of the voxel fallback, as a fraction of the largest extent."""
     max_faces: int = 200_000
     """Meshes above this many faces are decimated before repair (keeps the stage bounded)."""
+    fragment_share: float = 0.01
+    """Separate parts smaller than this share of the whole are stray fragments and are dropped
+    before scaling (flag ``fragments_dropped``). The share is of the volume when every piece
+    is closed, else of the surface area. 0 keeps every fragment."""
+    touch_tolerance: float = 0.02
+    """Pieces whose convex hulls come within this distance, as a fraction of the mesh's largest
+    extent, touch or interlock and form one part (one rigid body); farther ones are separate
+    parts. 0.02 is 1.1 mm on a 55 mm object: pybullet's random_urdfs, boxes meant as one
+    object, leave gaps of up to 0.93% of their extent between boxes (random_086)."""
+    parts: str = "split"
+    """What to do with a mesh of several separate large parts (a print plate): ``split`` makes
+    each part its own object (``<id>#1``, ``#2``, ... by decreasing size, all in one duplicate
+    group), ``largest`` keeps only the largest part (flag ``parts_dropped``), ``keep`` keeps
+    them all as one rigid body (flag ``multi_body``), ``reject`` rejects the mesh."""
 
 
 @dataclass
@@ -349,6 +363,20 @@ def load_recipe(path: str | Path) -> Recipe:
     return recipe_from_dict(data, path=p, sha256=hashlib.sha256(raw).hexdigest())
 
 
+# Repair settings added after stores were in use: in the key only away from their defaults,
+# so objects built before them keep their keys (their output is unchanged at the defaults
+# unless the mesh has separate parts, see docs/manifest.md).
+_LATE_REPAIR_FIELDS = ("fragment_share", "touch_tolerance", "parts")
+
+
+def _repair_params(cfg: RepairConfig) -> dict[str, Any]:
+    params = dataclasses.asdict(cfg)
+    for name in _LATE_REPAIR_FIELDS:
+        if params[name] == getattr(RepairConfig, name):
+            del params[name]
+    return params
+
+
 def stage_params(recipe: Recipe) -> dict[str, Any]:
     """The recipe settings that change what one object's stages produce (part of its store key).
 
@@ -357,7 +385,7 @@ def stage_params(recipe: Recipe) -> dict[str, Any]:
     """
     params = {
         "normalize": dataclasses.asdict(recipe.normalize),
-        "repair": dataclasses.asdict(recipe.repair),
+        "repair": _repair_params(recipe.repair),
         "decompose": dataclasses.asdict(recipe.decompose),
         "pointcloud": dataclasses.asdict(recipe.pointcloud),
         "verify": dataclasses.asdict(recipe.verify),

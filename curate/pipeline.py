@@ -7,7 +7,9 @@ reason, and the build goes on.
 
 The result is a plain dict, the same whether fresh or read back from the store:
 ``{"status": "ok", "entry": {...}, "times": {stage: s}}`` with file paths relative to the
-object's folder, or ``{"status": "rejected", "stage": ..., "reason": ..., "times": ...}``.
+object's folder, ``{"status": "rejected", "stage": ..., "reason": ..., "times": ...}``, or,
+for a mesh of several separate parts under ``[repair] parts = "split"``,
+``{"status": "split", "parts": n, "times": ...}``: the build then runs one record per part.
 """
 
 from __future__ import annotations
@@ -157,6 +159,8 @@ def key_for(record: SourceRecord, recipe: Recipe) -> tuple[str, list[dict[str, s
         # Contents, not paths: the same bytes found at two paths share one object.
         "files": [h["sha256"] for h in hashes],
     }
+    if record.part is not None:  # absent for whole meshes, so their keys are as before
+        params["part"] = record.part
     return object_key([h["sha256"] for h in hashes], params, orientation_seed(recipe.seed, record)), hashes
 
 
@@ -176,7 +180,7 @@ def run_stages(
     from curate.mesh.load import load_mesh
     from curate.mesh.pointcloud import sample_pointcloud, save_pointcloud
     from curate.mesh.pose import orient_and_settle, scale_and_centre
-    from curate.mesh.repair import repair_mesh
+    from curate.mesh.repair import PartsFound, repair_mesh
     from curate.mesh.urdf import write_obj, write_urdf
     from curate.mesh.verify import verify_object
     from curate.sources.roots import guard
@@ -202,7 +206,12 @@ def run_stages(
         times["load"] = time.perf_counter() - t
 
         t = enter("repair")
-        mesh, flags, repair_info = repair_mesh(mesh, recipe.repair)
+        try:
+            mesh, flags, repair_info = repair_mesh(mesh, recipe.repair, part=record.part)
+        except PartsFound as e:
+            # Not an object: the build makes one record per part (curate.build) and runs those.
+            times["repair"] = time.perf_counter() - t
+            return {"status": "split", "parts": e.count, "times": times}
         flags = list(flags)
         times["repair"] = time.perf_counter() - t
 

@@ -43,13 +43,15 @@ def _repair(mesh: trimesh.Trimesh, **cfg) -> tuple[trimesh.Trimesh, list[str], d
 def test_thingi10k_defect_samples(datasets_root: Path, name: str):
     mesh, _ = load_mesh(datasets_root / THINGI / f"{name}.stl", unit_scale=0.001)
     try:
-        out, flags, info = _repair(mesh)
+        # "keep": this checks the solid; splitting plates is tests/test_parts.py's.
+        out, flags, info = _repair(mesh, parts="keep")
     except StageError as e:
         assert e.stage == "repair" and e.reason
         return
     assert_valid_solid(out)
     assert info["faces_in"] == len(mesh.faces) and info["faces_out"] == len(out.faces)
-    assert set(flags) <= {"decimated", "holes_filled", "remeshed", "multi_body"}
+    assert set(flags) <= {"decimated", "holes_filled", "remeshed", "multi_body", "normals_fixed",
+                          "fragments_dropped"}
     assert ("multi_body" in flags) == (info["components"] > 1)
 
 
@@ -178,7 +180,7 @@ def test_separate_bodies_kept():
     b = trimesh.creation.box(
         extents=(1, 1, 1), transform=trimesh.transformations.translation_matrix([3, 0, 0])
     )
-    out, flags, info = _repair(trimesh.util.concatenate([a, b]))
+    out, flags, info = _repair(trimesh.util.concatenate([a, b]), parts="keep")
     assert_valid_solid(out)
     assert "multi_body" in flags and info["components"] == 2 and info["unioned"] is False
     assert abs(out.volume - 2.0) < 1e-9

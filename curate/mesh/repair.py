@@ -31,6 +31,7 @@ from curate.config import RepairConfig
 from curate.errors import StageError
 
 _FALLBACKS = ("manifold", "voxel", "none")
+_PARTS = ("split", "largest", "keep", "reject")
 # Most bodies tested pairwise for nesting; past this the O(n^2) containment test is skipped
 # and every body is taken as an outer one (a cavity among hundreds of shells is not found).
 _MAX_NESTING_BODIES = 64
@@ -294,6 +295,7 @@ class _Attempt:
         self.watertight_in = bool((counts == 2).all())
         self.components_in = int(n)
         f, flip = _fix_winding(f, pairs, same, labels)
+        self._n_in = len(f)  # fill faces come after these
         self.holes_filled = self.holes_open = 0
         if (counts == 1).any():
             v, f, self.holes_filled, self.holes_open = _fill_holes(v, f, max_hole_edges)
@@ -304,6 +306,8 @@ class _Attempt:
         # A pair stays inconsistent when exactly one of its faces was not flipped to match:
         # only on a non-orientable body, where the spanning tree cannot satisfy every edge.
         consistent = not (same ^ flip[pairs[:, 0]] ^ flip[pairs[:, 1]]).any()
+        self._flip = flip
+        self.normals_fixed = False
         self.vertices, self.faces = v, f
         self.n_bodies = int(n)
         self.labels = labels
@@ -332,6 +336,10 @@ class _Attempt:
             fl = cavity[labels]
             f[fl] = f[fl][:, ::-1]
             vol = np.where(cavity, -vol, vol)
+        # Net change per face against the input: a flip by the BFS and a flip of its body can
+        # cancel out (a seed face wound the wrong way), and so can a cavity turned twice.
+        net = self._flip ^ flip_body[labels] ^ cavity[labels]
+        self.normals_fixed = bool(net[: self._n_in].any())
         self.faces = f
         self.depth = depth
         self.volume = float(vol.sum())
@@ -353,6 +361,157 @@ class _Attempt:
         )
         np.fill_diagonal(overlap, False)
         return bool(overlap.any())
+
+
+# ---------------------------------------------------------------------------------------
+# fragments and separate parts
+
+
+class PartsFound(Exception):
+    """Raised by :func:`repair_mesh` under ``parts = "split"`` when no part was asked for and
+    the mesh holds ``count`` separate parts: the caller makes one object per part."""
+
+    def __init__(self, count: int):
+        super().__init__(f"{count} separate parts")
+        self.count = count
+
+
+def _hulls_touch(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
+    """Whether the convex hulls of point sets ``a`` (n, 3) and ``b`` (k, 3) come within ``tol``.
+
+    A linear program looks for one point inside both hulls, each grown by ``tol`` along its
+    facet normals; flat or tiny hulls that qhull cannot build fall back to their boxes.
+    """
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        ha, hb = ConvexHull(a).equations, ConvexHull(b).equations  # rows (normal (3,), offset)
+    except (QhullError, ValueError):
+        return bool(np.all(a.min(0) <= b.max(0) + tol) and np.all(b.min(0) <= a.max(0) + tol))
+    eq = np.vstack([ha, hb])
+    res = linprog(np.zeros(3), A_ub=eq[:, :3], b_ub=-eq[:, 3] + tol, bounds=[(None, None)] * 3,
+                  method="highs")
+    return bool(res.status == 0)
+
+
+def _pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, np.ndarray]:
+    """Pieces connected through shared vertices: (count, label per face (m,))."""
+    n_v = len(vertices)
+    m = len(faces)
+    rows = np.repeat(np.arange(m), 3)
+    graph = scipy.sparse.coo_matrix((np.ones(3 * m), (rows, faces.ravel())), shape=(m, n_v))
+    adj = scipy.sparse.bmat([[None, graph], [graph.T, None]])
+    _, labels = scipy.sparse.csgraph.connected_components(adj, directed=False)
+    face_labels = labels[:m]
+    _, face_labels = np.unique(face_labels, return_inverse=True)
+    return int(face_labels.max()) + 1, face_labels.ravel()
+
+
+def find_parts(
+    vertices: np.ndarray, faces: np.ndarray, touch_tolerance: float
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """Group a cleaned mesh's pieces into parts that touch, and size each part.
+
+    Pieces (sets of faces joined by shared vertices) whose convex hulls come within
+    ``touch_tolerance`` times the largest extent are one part, so touching, interlocking and
+    nested pieces (a cavity's shell, a ring through a ring) stay together.
+
+    Args:
+        vertices: (n, 3) float64, cleaned (coincident vertices merged).
+        faces: (m, 3) int64.
+        touch_tolerance: contact distance as a fraction of the largest extent.
+
+    Returns:
+        (part of each face (m,) int, numbered 0.. by decreasing size, size of each part (p,),
+        ``"volume"`` or ``"area"``: what the sizes measure; volume when every piece is closed).
+    """
+    n, labels = _pieces(vertices, faces)
+    if n == 1:
+        return np.zeros(len(faces), dtype=np.int64), np.ones(1), "volume"
+    inverse, counts = _edge_groups(faces)
+    open_face = (counts[inverse] != 2).reshape(-1, 3).any(axis=1)
+    closed = not np.bincount(labels, weights=open_face, minlength=n).any()
+    tri = vertices[faces]
+    if closed:
+        measure = np.abs(_signed_volumes(vertices, faces, labels, n))
+    else:
+        area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) / 2
+        measure = np.bincount(labels, weights=area, minlength=n)
+    tol = touch_tolerance * float(np.ptp(vertices, axis=0).max())
+    lo, hi = _body_boxes(vertices, faces, labels, n)
+    points = [np.unique(faces[labels == i].ravel()) for i in range(n)]
+    root = np.arange(n)
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = int(root[i])
+        return i
+
+    near = np.all(lo[:, None, :] <= hi[None, :, :] + tol, axis=2) & np.all(
+        lo[None, :, :] <= hi[:, None, :] + tol, axis=2
+    )
+    for i, j in zip(*np.nonzero(np.triu(near, 1))):
+        ri, rj = find(int(i)), find(int(j))
+        if ri != rj and _hulls_touch(vertices[points[i]], vertices[points[j]], tol):
+            root[max(ri, rj)] = min(ri, rj)
+    group = np.array([find(i) for i in range(n)])
+    _, group = np.unique(group, return_inverse=True)
+    size = np.bincount(group, weights=measure)
+    # Largest first; ties broken by the part's lowest corner so the numbering is stable.
+    corner = np.array([lo[group == g].min(axis=0) for g in range(len(size))])
+    order = np.lexsort((corner[:, 2], corner[:, 1], corner[:, 0], -size))
+    rank = np.empty(len(size), dtype=np.int64)
+    rank[order] = np.arange(len(size))
+    return rank[group[labels]], size[order], "volume" if closed else "area"
+
+
+def _keep_faces(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces ``keep`` (m,) bool and only the vertices they use."""
+    f = faces[keep]
+    used = np.unique(f)
+    remap = np.full(len(vertices), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[f]
+
+
+def _select_parts(
+    v: np.ndarray, f: np.ndarray, cfg: RepairConfig, part: int | None, flags: list[str], info: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """Drop stray fragments, then apply ``cfg.parts`` (see :func:`repair_mesh`)."""
+    if cfg.parts not in _PARTS:
+        raise StageError("repair", f"unknown parts setting {cfg.parts!r}; known: {', '.join(_PARTS)}")
+    if part is not None and cfg.parts != "split":
+        raise StageError("repair", f"part {part} asked for, but parts = {cfg.parts!r}")
+    if part is None and cfg.fragment_share <= 0 and cfg.parts == "keep":
+        return v, f
+    rank, size, measure = find_parts(v, f, cfg.touch_tolerance)
+    big = size >= cfg.fragment_share * size.sum()
+    n_frag = int((~big).sum())
+    n_parts = int(big.sum())
+    if n_frag:
+        flags.append("fragments_dropped")
+        info["fragments_dropped"] = n_frag
+        info["fragments_share"] = float(size[~big].sum() / size.sum())
+        info["fragments_measure"] = measure
+    if n_parts > 1:
+        info["parts"] = n_parts
+        if cfg.parts == "reject":
+            raise StageError("repair", f"{n_parts} separate parts (parts = \"reject\")")
+        if cfg.parts == "split" and part is None:
+            raise PartsFound(n_parts)
+        if cfg.parts == "largest":
+            flags.append("parts_dropped")
+            big = np.arange(len(size)) == 0
+    if part is not None:
+        if not 1 <= part <= n_parts:
+            raise StageError("repair", f"part {part} asked for, but the mesh has {n_parts}")
+        info["part"] = part
+        big = np.arange(len(size)) == part - 1
+    if big.all():
+        return v, f
+    return _keep_faces(v, f, big[rank])
 
 
 # ---------------------------------------------------------------------------------------
@@ -508,12 +667,14 @@ def _decimate(
 
 
 def repair_mesh(
-    mesh: trimesh.Trimesh, cfg: RepairConfig
+    mesh: trimesh.Trimesh, cfg: RepairConfig, part: int | None = None
 ) -> tuple[trimesh.Trimesh, list[str], dict]:
     """Make ``mesh`` a valid closed solid with outward normals.
 
     Steps: merge duplicate vertices (also across UV/normal seams), drop degenerate and
-    duplicate faces, decimate above ``cfg.max_faces``, make winding consistent, fill holes of
+    duplicate faces, drop stray fragments (pieces that touch nothing and are under
+    ``cfg.fragment_share`` of the whole) and apply ``cfg.parts`` to separate large parts,
+    decimate above ``cfg.max_faces``, make winding consistent, fill holes of
     at most ``cfg.max_hole_edges`` edges, orient every body outward (cavities inward), union
     interpenetrating bodies. A mesh that is still not a valid solid goes through
     ``cfg.fallback`` and then the other fallback.
@@ -521,17 +682,23 @@ def repair_mesh(
     Args:
         mesh: vertices (n, 3) float64 in metres, faces (m, 3); left unchanged.
         cfg: repair settings.
+        part: under ``parts = "split"``, which part (1 = the largest) to make the object of.
 
     Returns:
-        (solid, flags, info): flags from ``decimated``, ``holes_filled``, ``remeshed``,
-        ``multi_body``; info has ``faces_in``, ``faces_out``, ``vertices_out``,
+        (solid, flags, info): flags from ``fragments_dropped``, ``parts_dropped``,
+        ``decimated``, ``normals_fixed`` (faces wound inward or against their neighbours were
+        turned), ``holes_filled``, ``remeshed``, ``multi_body``; info has ``faces_in``, ``faces_out``, ``vertices_out``,
         ``watertight_in`` (closed after merging seams, before any other fix),
         ``components_in``, ``components``, ``degenerate_faces``, ``duplicate_faces``,
         ``holes_filled``, ``unioned``, ``method`` (``clean``, ``manifold`` or ``voxel``),
-        ``fallback_note`` and ``volume_m3``.
+        ``fallback_note`` and ``volume_m3``; and only where they apply, ``fragments_dropped``
+        (count), ``fragments_share``, ``fragments_measure`` (``volume`` or ``area``),
+        ``parts`` (separate parts found) and ``part`` (the one kept).
 
     Raises:
-        StageError: ("repair", reason) when no valid solid can be made.
+        StageError: ("repair", reason) when no valid solid can be made, or under
+            ``parts = "reject"`` when the mesh has several parts.
+        PartsFound: under ``parts = "split"`` with ``part`` None and several parts.
     """
     if cfg.fallback not in _FALLBACKS:
         raise StageError(
@@ -552,6 +719,9 @@ def repair_mesh(
     spread = np.linalg.svd(v - v.mean(axis=0), compute_uv=False)
     if spread[-1] <= 1e-9 * spread[0]:
         raise StageError("repair", "flat: all vertices lie in one plane, so there is no volume")
+    # Before decimation and scaling: the scale must be fitted to the object, not to the
+    # spread of stray fragments around it.
+    v, f = _select_parts(v, f, cfg, part, flags, info)
     if len(f) > cfg.max_faces:
         _, _, counts = _manifold_pairs(f)
         info["watertight_in"] = bool((counts == 2).all())
@@ -560,6 +730,7 @@ def repair_mesh(
 
     # Already cleaned above, unless decimation made new slivers.
     att = _Attempt(v, f, cfg.max_hole_edges, clean="decimated" in flags)
+    normals_fixed = att.valid and att.normals_fixed
     closed_in = getattr(att, "watertight_in", False)
     info.setdefault("watertight_in", closed_in)
     info["components_in"] = getattr(att, "components_in", 0)
@@ -598,6 +769,8 @@ def repair_mesh(
             tried = f"; fallbacks failed ({'; '.join(notes)})" if notes else " (fallback disabled)"
             raise StageError("repair", f"not a valid solid: {problem}{tried}")
         flags.append("remeshed")
+    elif normals_fixed:
+        flags.append("normals_fixed")
 
     if att.n_bodies > 1:
         flags.append("multi_body")

@@ -159,6 +159,10 @@ def apply_sets(objects: list[dict], rejected: list[dict], recipe: Recipe, manife
     pairs_checked = 0
     if dc.enabled and len(objects) > 1:
         groups, pairs_checked = _near_dup(objects, recipe, Path(manifest_dir), warnings)
+    from curate.sets.dedup import with_part_groups
+
+    # Always, dedup or not: the parts of one split mesh must never straddle two splits.
+    groups = with_part_groups(objects, groups)
     by_id = {e["id"]: e for e in objects}
     for oid, g in groups.items():
         by_id[oid]["duplicate_group"] = g

@@ -44,6 +44,9 @@ def exact_groups(entries: Iterable[dict[str, Any]]) -> dict[str, list[str]]:
     by_hash: dict[str, list[str]] = {}
     for e in entries:
         h = (e.get("source") or {}).get("sha256")
+        part = e.get("part")
+        if h and part:  # the parts of one file share its hash but are different objects
+            h = f"{h}#{part['index']}"
         if h:
             by_hash.setdefault(h, []).append(e["id"])
     return {h: sorted(ids) for h, ids in sorted(by_hash.items()) if len(ids) > 1}
@@ -225,6 +228,31 @@ class _UnionFind:
             # the smaller id is the root, so a group's name never depends on the order of unions
             lo, hi = sorted((ra, rb))
             self.parent[hi] = lo
+
+
+def with_part_groups(entries: Iterable[dict[str, Any]], groups: dict[str, str]) -> dict[str, str]:
+    """``groups`` (id -> group name) with the parts of each split mesh joined into one group.
+
+    The parts of one print plate (entries with ``part.of``, see docs/manifest.md) came from one
+    file, so they must land in one split; a part that is also a near-duplicate of another
+    object joins that object's group too. Group names are the smallest member id.
+    """
+    entries = list(entries)
+    ids = [e["id"] for e in entries]
+    uf = _UnionFind(ids)
+    for i, g in groups.items():
+        if i in uf.parent and g in uf.parent:
+            uf.union(i, g)
+    first: dict[str, str] = {}
+    for e in entries:
+        src = (e.get("part") or {}).get("of")
+        if src:
+            uf.union(first.setdefault(src, e["id"]), e["id"])
+    roots = {i: uf.find(i) for i in ids}
+    sizes: dict[str, int] = {}
+    for r in roots.values():
+        sizes[r] = sizes.get(r, 0) + 1
+    return {i: r for i, r in roots.items() if sizes[r] > 1}
 
 
 def near_duplicate_groups(

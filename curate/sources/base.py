@@ -60,6 +60,8 @@ class SourceRecord:
             archive extraction cache), set by :meth:`Ingestor.records`; the pipeline refuses
             any open outside them while it reads the sources (:mod:`curate.sources.roots`).
             Empty for a record made by hand, which turns that guard off.
+        part: which separate part of the mesh this record stands for (1 = the largest), set
+            by the build under ``[repair] parts = "split"``; None for the whole mesh.
     """
 
     id: str
@@ -75,6 +77,7 @@ class SourceRecord:
     rel_path: str = ""
     scale: float | None = None
     roots: tuple[Path, ...] = field(default=(), compare=False)
+    part: int | None = None
 
     @property
     def unit_scale(self) -> float:
