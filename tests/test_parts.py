@@ -208,3 +208,28 @@ def test_sigterm_on_build_leaves_no_worker(tmp_path):
     for k in left:  # never leave them running whatever the outcome
         os.kill(k, signal.SIGKILL)
     assert not left, f"{len(left)} of {len(kids)} child processes outlived the SIGTERM'd build"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux only")
+def test_sigterm_on_map_unordered_leaves_no_worker():
+    # The pool that curate eval runs its episodes on.
+    code = ("import time\nfrom curate.backends import map_unordered\n"
+            "for _ in map_unordered(time.sleep, [60, 60], 2):\n    pass\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], env=ENV)
+    kids: list[int] = []
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and len(kids) < 3:
+        time.sleep(0.2)
+        kids = _children(proc.pid)
+    time.sleep(1.0)  # past the workers' initializer
+    kids = _children(proc.pid)
+    assert proc.poll() is None and len(kids) >= 3, kids
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    left = [k for k in kids if _alive(k)]
+    for k in left:
+        os.kill(k, signal.SIGKILL)
+    assert not left, f"{len(left)} of {len(kids)} pool processes outlived the SIGTERM'd parent"
