@@ -25,7 +25,9 @@ def ray_cluster():
     """A local Ray instance with 2 CPUs, shared by every test here."""
     if ray.is_initialized():
         ray.shutdown()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # Workers at the test's niceness, not Ray's default +15 (starved on a busy machine).
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             _system_config={"worker_niceness": 0})
     yield
     ray.shutdown()
 
