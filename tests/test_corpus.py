@@ -46,7 +46,7 @@ EXPECTED: dict[str, tuple] = {
     "collinear_points": ("rejected", "repair", "degenerate"),
     "non_manifold_edges": ("built", {"remeshed"}, {}),
     "self_intersection": ("built", {"remeshed"}, {}),
-    "inverted_normals": ("built", set(), {}),
+    "inverted_normals": ("built", {"normals_fixed"}, {}),
     "missing_mtl": ("built", set(), {"missing_files": ["nowhere.mtl"]}),
     "missing_texture": ("built", set(), {"missing_files": ["missing_texture.png"]}),
     "unicode_xml_name": ("built", set(), {}),
@@ -58,8 +58,7 @@ EXPECTED: dict[str, tuple] = {
     "archive_link_out": ("rejected", "ingest", REASON),
     "archive_zip_bomb": ("rejected", "ingest", "zip bomb"),
 }
-# Another part of issue 10 changes how fragments are handled: built with a flag, or rejected
-# with a stage and a reason, both are fine here.
+# Tiny fragments around a body: dropped by repair (docs/manifest.md), checked on their own.
 FRAGMENTS = "tiny_fragments"
 
 RECIPE = """name = "corpus"
@@ -170,10 +169,10 @@ def test_every_bad_input_is_flagged_or_rejected_with_stage_and_reason(corpus_bui
             if item["stage"] == "load":
                 assert Path(item["path"]).name in item["reason"], (kind, item["reason"])
     status, item = got[FRAGMENTS]
-    if status == "built":
-        assert {"multi_body", "fragments_dropped"} & set(item["flags"]), item["flags"]
-    else:
-        assert item["stage"] and item["reason"]
+    # Dropped before scaling, so the body is built at the box size instead of failing verify.
+    assert status == "built", item
+    assert "fragments_dropped" in item["flags"] and item["repair"]["fragments_dropped"] == 3, item["flags"]
+    assert max(item["extents_m"]) == pytest.approx(0.055, rel=1e-3)
 
 
 def test_good_objects_beside_the_bad_are_built_and_valid(corpus_build):
