@@ -16,6 +16,10 @@ Per engine (PyBullet first, as before #11; then MuJoCo):
 Then, with both engines, MuJoCo against PyBullet on the same episodes (policies, objects,
 seeds): engine time per simulated second, env time per episode, episodes per minute per core.
 
+``--eval-speed MANIFEST`` measures instead what issue #9 asks: one policy over the benchmark's
+test, Chal-H and Chal-T with 3 episodes per object, with 1 worker and with 2 on the same
+episodes (wall time, episodes per minute, speedup; docs/benchmark.md has the figures).
+
 Without ``--manifest`` it makes the test objects of ``tests/simkit.py`` (a box and a cylinder)
 in a temporary folder. Times are wall-clock on a shared machine: compare ratios, not seconds.
 """
@@ -231,7 +235,18 @@ def main() -> int:
     ap.add_argument("--raw-steps", type=int, default=480, help="raw physics steps per object")
     ap.add_argument("--engines", nargs="+", default=["pybullet", "mujoco"], choices=["pybullet", "mujoco"],
                     help="engines to measure (default: both, PyBullet first)")
-    args = ap.parse_args()
+    ap.add_argument("--eval-speed", type=Path, default=None, metavar="MANIFEST",
+                    help="instead: the benchmark evaluation's throughput on MANIFEST (one policy over "
+                    "test + Chal-H + Chal-T, 3 episodes per object, 1 worker against 2; "
+                    "bench/eval_speed.py, whose flags follow after --)")
+    args, rest = ap.parse_known_args()
+    if args.eval_speed is not None:
+        sys.path.insert(0, str(ROOT / "bench"))
+        import eval_speed
+
+        return eval_speed.main([str(args.eval_speed), *[a for a in rest if a != "--"]])
+    if rest:
+        ap.error(f"unrecognized arguments: {' '.join(rest)}")
 
     results = {}
     with tempfile.TemporaryDirectory(prefix="curate-bench-env-") as tmp:
