@@ -3,7 +3,7 @@ episodes per object, run with 1 worker and with N workers on the same episodes (
 point 6; ``bench/env.py --eval-speed`` calls this).
 
     .venv/bin/python bench/eval_speed.py manifests/paper_embedded.manifest.json \\
-        [--policy passive] [--episodes-per-object 3] [--workers 2] [--objects 0]
+        [--policy passive] [--episodes-per-object 3] [--workers 2] [--objects 0] [--yaw-range-deg 45]
 
 ``--objects M`` keeps the first M objects of each split (sorted ids; 0 = all) for a quicker run.
 Prints episodes, wall time and episodes per minute for each worker count, the speedup, and
@@ -50,15 +50,19 @@ def _subset_manifest(manifest: Path, objects: int, tmp: Path) -> Path:
     return out
 
 
-def run(manifest: Path, policy: str, k: int, workers: int) -> tuple[list[dict[str, Any]], float, int]:
+def run(manifest: Path, policy: str, k: int, workers: int, yaw: float) -> tuple[list[dict[str, Any]], float, int]:
     """All splits once; returns (tables, wall seconds, episodes)."""
-    from curate.eval import evaluate
+    from curate.baselines import get_policy
+    from curate.eval import evaluate, with_policy_settings
+    from curate.sim.env import EnvConfig
 
+    pol = get_policy(policy)
+    config = with_policy_settings(EnvConfig(gripper=pol.gripper, yaw_range_deg=yaw), pol)
     tables, n = [], 0
     t0 = time.perf_counter()
     for split in SPLITS:
-        table, res = evaluate(manifest, split, policy, workers=workers, episodes_per_object=k,
-                              progress=False)
+        table, res = evaluate(manifest, split, policy, config=config, workers=workers,
+                              episodes_per_object=k, progress=False)
         tables.append(table)
         n += len(res)
     return tables, time.perf_counter() - t0, n
@@ -73,14 +77,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes-per-object", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--objects", type=int, default=0, help="first M objects per split (0: all)")
+    ap.add_argument("--yaw-range-deg", type=float, default=45.0,
+                    help="object yaw range, so that an object's K episodes differ (default: 45)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         m = _subset_manifest(args.manifest, args.objects, Path(tmp)) if args.objects else args.manifest
-        one, t1, n = run(m, args.policy, args.episodes_per_object, 1)
-        many, tn, _ = run(m, args.policy, args.episodes_per_object, args.workers)
+        one, t1, n = run(m, args.policy, args.episodes_per_object, 1, args.yaw_range_deg)
+        many, tn, _ = run(m, args.policy, args.episodes_per_object, args.workers, args.yaw_range_deg)
     same = [a["episodes"] for a in one] == [b["episodes"] for b in many]
     print(f"{args.policy}, {args.episodes_per_object} episodes per object over {', '.join(SPLITS)}: "
-          f"{n} episodes")
+          f"{n} episodes, yaw ±{args.yaw_range_deg:g}°")
     print(f"  1 worker : {t1:7.1f} s  {60 * n / t1:6.1f} episodes/min")
     print(f"  {args.workers} workers: {tn:7.1f} s  {60 * n / tn:6.1f} episodes/min")
     print(f"  speedup {t1 / tn:.2f}x; tables identical: {same}")
