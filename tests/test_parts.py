@@ -233,3 +233,17 @@ def test_sigterm_on_map_unordered_leaves_no_worker():
     for k in left:
         os.kill(k, signal.SIGKILL)
     assert not left, f"{len(left)} of {len(kids)} pool processes outlived the SIGTERM'd parent"
+
+
+def test_fragments_of_an_open_mesh_are_measured_by_area():
+    box = trimesh.creation.box(extents=(0.03, 0.02, 0.01))
+    body = trimesh.Trimesh(box.vertices, box.faces[1:], process=False)  # one triangle missing
+    specks = [trimesh.Trimesh([[x, 0.1, 0], [x + 0.001, 0.1, 0], [x, 0.101, 0]], [[0, 1, 2]], process=False)
+              for x in (0.0, 0.05)]
+    out, flags, info = repair_mesh(trimesh.util.concatenate([body, *specks]), RepairConfig())
+    assert info["fragments_measure"] == "area" and info["fragments_dropped"] == 2
+    assert {"fragments_dropped", "holes_filled"} <= set(flags)
+    assert out.is_watertight and out.volume == pytest.approx(6e-6, rel=1e-9)
+    # fragment_share = 0 keeps them; a flat speck then is a part of its own and no solid.
+    with pytest.raises((PartsFound, StageError)):
+        repair_mesh(trimesh.util.concatenate([body, *specks]), RepairConfig(fragment_share=0.0))

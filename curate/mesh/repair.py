@@ -15,6 +15,11 @@ What it cannot fix goes to a robust fallback, and the object is flagged ``remesh
 Separate closed bodies whose boxes overlap are unioned with manifold3d on the cheap path too,
 so interpenetrating parts do not count their shared volume twice in the mass integrals.
 
+Before anything else, pieces are grouped into parts (pieces whose convex hulls come within
+``touch_tolerance`` of each other touch or interlock); parts under ``fragment_share`` of the
+whole are dropped as stray fragments, and several large parts follow ``parts`` (split, largest,
+keep, reject). Scaling comes later, so it is fitted to the object, not to its fragments.
+
 Winding is made consistent here with array operations and one BFS order rather than trimesh's
 ``fix_winding``, which walks face pairs in Python (0.9 s CPU on a 16k-face YCB scan with 2%
 of its faces flipped, against about 30 ms here, edge grouping included).
@@ -376,19 +381,27 @@ class PartsFound(Exception):
         self.count = count
 
 
-def _hulls_touch(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
-    """Whether the convex hulls of point sets ``a`` (n, 3) and ``b`` (k, 3) come within ``tol``.
-
-    A linear program looks for one point inside both hulls, each grown by ``tol`` along its
-    facet normals; flat or tiny hulls that qhull cannot build fall back to their boxes.
-    """
-    from scipy.optimize import linprog
+def _hull_planes(points: np.ndarray) -> np.ndarray | None:
+    """Facet planes (f, 4) of the convex hull of ``points`` (n, 3): unit normal and offset,
+    inside where ``normal . x + offset <= 0``; None for a flat or tiny set qhull cannot hull."""
     from scipy.spatial import ConvexHull, QhullError
 
     try:
-        ha, hb = ConvexHull(a).equations, ConvexHull(b).equations  # rows (normal (3,), offset)
+        return ConvexHull(points).equations
     except (QhullError, ValueError):
-        return bool(np.all(a.min(0) <= b.max(0) + tol) and np.all(b.min(0) <= a.max(0) + tol))
+        return None
+
+
+def _hulls_touch(ha: np.ndarray | None, hb: np.ndarray | None, box_gap: float, tol: float) -> bool:
+    """Whether two convex hulls (facet planes from :func:`_hull_planes`) come within ``tol``.
+
+    A linear program looks for one point inside both hulls, each grown by ``tol`` along its
+    facet normals; a hull qhull could not build falls back to the boxes' gap ``box_gap``.
+    """
+    from scipy.optimize import linprog
+
+    if ha is None or hb is None:
+        return box_gap <= tol
     eq = np.vstack([ha, hb])
     res = linprog(np.zeros(3), A_ub=eq[:, :3], b_ub=-eq[:, 3] + tol, bounds=[(None, None)] * 3,
                   method="highs")
@@ -449,12 +462,22 @@ def find_parts(
             i = int(root[i])
         return i
 
-    near = np.all(lo[:, None, :] <= hi[None, :, :] + tol, axis=2) & np.all(
-        lo[None, :, :] <= hi[:, None, :] + tol, axis=2
-    )
-    for i, j in zip(*np.nonzero(np.triu(near, 1))):
-        ri, rj = find(int(i)), find(int(j))
-        if ri != rj and _hulls_touch(vertices[points[i]], vertices[points[j]], tol):
+    # Gap between two boxes: the largest per-axis separation (negative when they overlap).
+    gap = np.maximum(lo[:, None, :] - hi[None, :, :], lo[None, :, :] - hi[:, None, :]).max(axis=2)
+    i_idx, j_idx = np.nonzero(np.triu(gap <= tol, 1))
+    # Closest pairs first: they nearly always touch, so most later pairs are already joined
+    # and skip the linear program (100 touching boxes: about 100 programs, not 5,000).
+    order = np.argsort(gap[i_idx, j_idx], kind="stable")
+    planes: dict[int, np.ndarray | None] = {}
+
+    def hull(i: int) -> np.ndarray | None:
+        if i not in planes:
+            planes[i] = _hull_planes(vertices[points[i]])
+        return planes[i]
+
+    for i, j in zip(i_idx[order].tolist(), j_idx[order].tolist()):
+        ri, rj = find(i), find(j)
+        if ri != rj and _hulls_touch(hull(i), hull(j), float(gap[i, j]), tol):
             root[max(ri, rj)] = min(ri, rj)
     group = np.array([find(i) for i in range(n)])
     _, group = np.unique(group, return_inverse=True)
