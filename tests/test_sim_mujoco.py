@@ -32,14 +32,16 @@ def _full_inertia(m, body: int) -> np.ndarray:
     return r @ np.diag(m.body_inertia[body]) @ r.T
 
 
-def test_every_object_exports_and_loads_with_its_mass_and_inertia(small_manifest, tmp_path):
+def _check_export(manifest, tmp_path, at_least: int) -> None:
+    """Export every object of ``manifest`` and check each loads with its mass, COM, inertia,
+    hulls and friction, and that ``objects.xml`` holds them all."""
     from curate.cli import main
 
     out = tmp_path / "mjcf"
-    assert main(["export", "mjcf", str(small_manifest), "--out", str(out)]) == 0
+    assert main(["export", "mjcf", str(manifest), "--out", str(out)]) == 0
     index = json.loads((out / "index.json").read_text())
-    entries = {o["id"]: o for o in json.loads(small_manifest.read_text())["objects"]}
-    assert len(index["objects"]) == len(entries) >= 7
+    entries = {o["id"]: o for o in json.loads(manifest.read_text())["objects"]}
+    assert len(index["objects"]) == len(entries) >= at_least
     for o in index["objects"]:
         e = entries[o["id"]]
         m = mujoco.MjModel.from_xml_path(str(out / o["file"]))
@@ -53,6 +55,24 @@ def test_every_object_exports_and_loads_with_its_mass_and_inertia(small_manifest
         assert np.allclose(m.geom_friction[hulls[0]], [0.2, 0.0, 0.001])
     every = mujoco.MjModel.from_xml_path(str(out / "objects.xml"))
     assert every.nbody == len(entries) + 1
+
+
+def test_every_object_exports_and_loads_with_its_mass_and_inertia(small_manifest, tmp_path):
+    _check_export(small_manifest, tmp_path, at_least=7)
+
+
+@pytest.mark.slow
+def test_every_default_manifest_object_exports_and_loads(tmp_path):
+    """The issue's check on the real default manifest: `curate build` (48 objects, minutes of
+    CoACD on 2 cores) into a temporary store, then every object exported and loaded."""
+    from pathlib import Path
+
+    from curate.build import build
+    from curate.config import load_recipe
+
+    recipe = load_recipe(Path(__file__).resolve().parents[1] / "manifests" / "default.toml")
+    res = build(recipe, out=tmp_path / "default.manifest.json", store=tmp_path / "store", workers=2)
+    _check_export(res.manifest_path, tmp_path, at_least=48)
 
 
 @pytest.mark.parametrize("grid", [3, 4, 5])
