@@ -4,7 +4,9 @@ __version__ = "0.1.0"
 
 # Bumped whenever a stage changes what it writes: it is part of every store key, so a bump
 # rebuilds every object instead of serving stale results from the cache.
-PIPELINE_VERSION = "1"
+# "2": repair drops stray fragments, splits separate parts and flags normals it fixes (issue
+# #10), which changes what it writes for some meshes (8 of pybullet's random_urdfs split).
+PIPELINE_VERSION = "2"
 
 
 def _register_envs() -> None:

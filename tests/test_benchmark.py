@@ -34,6 +34,8 @@ def test_paper_embedded_recipe_resolves_to_the_paper_counts():
     assert (recipe.challenge.chal_h, recipe.challenge.chal_t) == (50, 58)
     assert recipe.challenge.procedural_fill and not recipe.split.challenge_in_train
     assert recipe.split.unseen_per_dataset
+    # The benchmark keeps pybullet's multi-part random_urdfs whole, as they were measured.
+    assert (recipe.repair.parts, recipe.repair.fragment_share) == ("keep", 0.0)
     records, rejected, warnings = collect_records(recipe)
     assert not rejected and not warnings
     by = Counter(r.id.split("/", 1)[0] for r in records)
