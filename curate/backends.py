@@ -223,6 +223,21 @@ def backend_from_args(args: argparse.Namespace) -> Backend:
     return Backend(getattr(args, "backend", "local") or "local", getattr(args, "address", None) or None)
 
 
+def expected_cost(task: Task) -> int:
+    """A cheap stand-in for a task's build time: its source file's size in bytes (CoACD's time
+    grows with the mesh), 0 when the file cannot be read."""
+    try:
+        return os.path.getsize(task.record.path)
+    except OSError:
+        return 0
+
+
+def longest_first(tasks: Iterable[Task]) -> list[Task]:
+    """``tasks`` by decreasing :func:`expected_cost`, ties in their given order (a stable sort,
+    so the schedule is deterministic)."""
+    return sorted(tasks, key=expected_cost, reverse=True)
+
+
 def run_tasks(
     tasks: Iterable[Task],
     recipe: Recipe,
@@ -231,7 +246,11 @@ def run_tasks(
     on_status: Callable[[int, str, str], None] | None = None,
     backend: Backend = LOCAL,
 ) -> Iterator[tuple[str, dict[str, Any], bool]]:
-    """The build's per-object pipeline on ``backend``; yields (id, result, cached) as they end."""
+    """The build's per-object pipeline on ``backend``; yields (id, result, cached) as they end.
+
+    Tasks start longest first (:func:`longest_first`), so that one long mesh started last does
+    not leave the other workers idle at the end; the manifest does not depend on the order."""
+    tasks = longest_first(tasks)
     if backend.is_ray:
         from curate import ray_backend
 

@@ -198,3 +198,19 @@ def test_killed_build_resumes_to_identical_bytes(tmp_path):
                           "--workers", "1"], check=True, env=env, capture_output=True, text=True)
     assert f"{n_done} cached" in out.stdout
     assert (run_dir / "m.manifest.json").read_bytes() == (ref_dir / "m.manifest.json").read_bytes()
+
+
+def test_tasks_start_longest_first(tmp_path):
+    """The build schedules the largest source files first, ties in record order, so a long
+    mesh does not start last and hold the build's tail on one worker (issue #10, point 9)."""
+    from curate.backends import Task, longest_first
+    from curate.sources.base import SourceRecord
+
+    sizes = {"a": 10, "b": 5000, "c": 10, "d": 800}
+    tasks = []
+    for name, n in sizes.items():
+        f = tmp_path / f"{name}.obj"
+        f.write_bytes(b"#" * n)
+        tasks.append(Task(SourceRecord(id=f"x/{name}", name=name, dataset="x", path=f), key=name))
+    tasks.append(Task(SourceRecord(id="x/gone", name="gone", dataset="x", path=tmp_path / "gone.obj"), key="gone"))
+    assert [t.key for t in longest_first(tasks)] == ["b", "d", "a", "c", "gone"]
