@@ -70,24 +70,6 @@ def shift_foxglove(topic: str, schema_name: str, schema_data: bytes, data: bytes
     return msg.SerializeToString()
 
 
-def _listener() -> Any:
-    from foxglove.websocket import ServerListener
-
-    class Listener(ServerListener):
-        """Notes subscriptions: the first starts playback; one to ``/scene`` asks for the mesh."""
-
-        def __init__(self) -> None:
-            self.subscribed = threading.Event()
-            self.scene_subscribed = threading.Event()
-
-        def on_subscribe(self, client: Any, channel: Any) -> None:
-            self.subscribed.set()
-            if channel.topic == "/scene":
-                self.scene_subscribed.set()
-
-    return Listener()
-
-
 class _Listener:
     """The attributes :func:`_play` uses (the SDK listener subclass is made on demand)."""
 
@@ -99,6 +81,15 @@ class _Listener:
         self.subscribed.set()
         if channel.topic == "/scene":
             self.scene_subscribed.set()
+
+
+def _listener() -> Any:
+    from foxglove.websocket import ServerListener
+
+    class Listener(_Listener, ServerListener):
+        """Notes subscriptions: the first starts playback; one to ``/scene`` asks for the mesh."""
+
+    return Listener()
 
 
 @dataclass
