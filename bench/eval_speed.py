@@ -26,8 +26,9 @@ SPLITS = ("test", "tag:chal-h", "tag:chal-t")
 
 
 def _subset_manifest(manifest: Path, objects: int, tmp: Path) -> Path:
-    """A copy of ``manifest`` keeping the first ``objects`` ids of each split (paths made
-    absolute so the copy resolves the same files)."""
+    """A copy of ``manifest`` keeping the first ``objects`` ids of each split, with every file
+    path (``curate.manifest.object_files``' roles) made absolute so the copy resolves the same
+    files."""
     import orjson
 
     from curate.manifest import load_manifest, resolve_path
@@ -38,13 +39,14 @@ def _subset_manifest(manifest: Path, objects: int, tmp: Path) -> Path:
     for split in SPLITS:
         for o in select_objects(doc, split, str(manifest))[:objects]:
             keep[o["id"]] = o
+    def absolute(p: str) -> str:
+        return str(resolve_path(manifest, p))
+
     objs = []
     for o in sorted(keep.values(), key=lambda o: o["id"]):
-        o = dict(o)
-        for k in ("urdf", "visual", "pointcloud"):
-            if o.get(k):
-                o[k] = str(resolve_path(manifest, o[k]))
-        objs.append(o)
+        objs.append({**o, "urdf": absolute(o["urdf"]), "visual": absolute(o["visual"]),
+                     "pointcloud": absolute(o["pointcloud"]),
+                     "collision": [absolute(c) for c in o.get("collision") or []]})
     out = tmp / "subset.manifest.json"
     out.write_bytes(orjson.dumps({**doc, "objects": objs}))
     return out

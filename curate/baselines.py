@@ -36,19 +36,22 @@ class Policy(Protocol):
         ...
 
 
-def _n_pins(obs: np.ndarray) -> int:
+def _grid(obs: np.ndarray) -> int:
+    """Pins per finger side of the gripper a flat observation comes from."""
     from curate.sim.env import grid_from_observation_size
 
-    return 2 * grid_from_observation_size(int(np.asarray(obs).shape[-1])) ** 2
+    return grid_from_observation_size(int(np.asarray(obs).shape[-1]))
 
 
-def _extensions(obs: np.ndarray) -> np.ndarray:
+def _n_pins(obs: np.ndarray) -> int:
+    return 2 * _grid(obs) ** 2
+
+
+def _extensions(obs: np.ndarray, grid: int) -> np.ndarray:
     """Pin (or jaw slot) extensions of a flat observation, metres: ``(n_pins,)``."""
     from curate.sim.env import split_observation
 
-    obs = np.asarray(obs)
-    n = _n_pins(obs)
-    return np.asarray(split_observation(obs, int(round((n // 2) ** 0.5)))["pin_extension"], np.float64)
+    return np.asarray(split_observation(np.asarray(obs), grid)["pin_extension"], np.float64)
 
 
 SETTLE_TOL_M = 0.001
@@ -93,13 +96,14 @@ class SqueezeThenLift:
         self._step = 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        n = _n_pins(obs)
+        grid = _grid(obs)
+        n = 2 * grid * grid
         k = self._step
         self._step += 1
         if self.press_steps is not None:
             lift = k + 1 >= self.press_steps
         else:
-            ext = _extensions(obs)
+            ext = _extensions(obs, grid)
             # Step 0 sees the retracted pins, so the earliest test compares steps 1 and 2.
             settled = (self._prev is not None and k >= 2
                        and float(np.abs(ext - self._prev).max()) <= self.settle_tol_m)

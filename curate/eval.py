@@ -445,9 +445,10 @@ def write_sweep(summary: dict[str, Any], path: Path) -> Path:
     ax.set_ylim(0, 100)
     if len(runs) == 1:
         ax2 = ax.twinx()
-        ax2.plot(x, [t["overall"]["Q1"] or 0.0 for t in summary["tables"]], "s--", color="tab:purple", label="Q1")
+        (only,) = runs.values()
+        ax2.plot(x, [t["overall"]["Q1"] or 0.0 for t in only], "s--", color="tab:purple", label="Q1")
         ax2.set_ylabel("Q1")
-        ax.set_title(f"{summary['tables'][0]['policy']}: {summary['sweep']} sweep", fontsize=10)
+        ax.set_title(f"{only[0]['policy']}: {summary['sweep']} sweep", fontsize=10)
     else:
         ax.legend(fontsize=8, loc="best")
         ax.set_title(f"{summary['sweep']} sweep on {summary.get('split', '')}", fontsize=10)
