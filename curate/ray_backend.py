@@ -251,8 +251,9 @@ class ActorQueue:
         ray = self._ray
         try:
             ray.get([a.close.remote() for a in self.actors], timeout=30)
-        except ray.exceptions.RayError:
-            pass  # an actor that already died has nothing left to close
+        except ray.exceptions.RayError as e:
+            # An actor that already died has nothing left to close; the kill below still runs.
+            log.debug("closing Ray actors: %s", e)
         for a in self.actors:
             ray.kill(a)
         self.actors = []
