@@ -245,3 +245,24 @@ def test_deterministic(datasets_root: Path):
     b, fb, ib = _repair(mesh)
     assert fa == fb and ia == ib
     assert a.vertices.tobytes() == b.vertices.tobytes() and a.faces.tobytes() == b.faces.tobytes()
+
+
+def test_manifold3d_refusal_is_a_fallback_not_a_crash():
+    """A mesh manifold3d refuses gives None (try the next fallback), whether the installed
+    manifold3d reports it through ``status()`` (3.x) or raises ``ManifoldError`` (4.x)."""
+    from curate.mesh.repair import _to_manifold
+
+    box = trimesh.creation.box()
+    open_box = np.asarray(box.faces[:-1])  # one triangle missing: not a 2-manifold
+    assert _to_manifold(np.asarray(box.vertices), open_box) is None
+    solid = _to_manifold(np.asarray(box.vertices), np.asarray(box.faces))
+    assert solid is not None and abs(solid.volume() - 1.0) < 1e-9
+
+
+def test_real_meshes_needing_the_fallback_are_repaired(datasets_root: Path):
+    """The YCB drill and the KIT glass bowl go through the fallbacks (with manifold3d 4.0 they
+    were rejected by an uncaught ManifoldError); they must come out as solids."""
+    for rel in ("ycb/035_power_drill/google_16k/textured.obj", "kit/Glassbowl_800_tex.obj"):
+        mesh, _ = load_mesh(datasets_root / rel, unit_scale=1.0)
+        out, flags, _ = repair_mesh(mesh, RepairConfig())
+        assert out.is_watertight and out.volume > 0, (rel, flags)

@@ -27,6 +27,8 @@ of its faces flipped, against about 30 ms here, edge grouping included).
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
@@ -34,6 +36,8 @@ import trimesh
 
 from curate.config import RepairConfig
 from curate.errors import StageError
+
+log = logging.getLogger(__name__)
 
 _FALLBACKS = ("manifold", "voxel", "none")
 _PARTS = ("split", "largest", "keep", "reject")
@@ -550,10 +554,24 @@ def _to_manifold(vertices: np.ndarray, faces: np.ndarray, merge: bool = False):
     )
     if merge:
         mesh.merge()
-    solid = manifold3d.Manifold(mesh)
+    try:
+        solid = manifold3d.Manifold(mesh)
+    except _manifold_errors() as e:
+        # manifold3d 4 raises on input that is not a 2-manifold, where 2.x and 3.x gave a
+        # Manifold whose status() said so; both mean "not this way".
+        log.debug("manifold3d refused the mesh: %s", e)
+        return None
     if solid.status() != manifold3d.Error.NoError or solid.is_empty():
         return None
     return solid
+
+
+def _manifold_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions manifold3d raises for invalid input (``ManifoldError`` from 4.0 on)."""
+    import manifold3d
+
+    err = getattr(manifold3d, "ManifoldError", None)
+    return (err,) if isinstance(err, type) and issubclass(err, BaseException) else ()
 
 
 def _from_manifold(solid) -> tuple[np.ndarray, np.ndarray]:
@@ -583,7 +601,11 @@ def _union_bodies(att: _Attempt) -> tuple[np.ndarray, np.ndarray] | None:
         if solid is None:
             return None
         parts.append(solid)
-    result = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+    try:
+        result = manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+    except _manifold_errors() as e:
+        log.debug("manifold3d union failed: %s", e)
+        return None
     if result.status() != manifold3d.Error.NoError or result.is_empty() or not result.volume() > 0:
         return None
     return _from_manifold(result)
