@@ -6,7 +6,10 @@ __version__ = "0.1.0"
 # rebuilds every object instead of serving stale results from the cache.
 # "2": repair drops stray fragments, splits separate parts and flags normals it fixes (issue
 # #10), which changes what it writes for some meshes (8 of pybullet's random_urdfs split).
-PIPELINE_VERSION = "2"
+# "3": the collision stage decimates CoACD's input, merges hulls by the error they add instead
+# of re-running CoACD with a cap, refines results over a 1.5 mm error limit and measures the
+# hulls after thinning (issue #10, point 9).
+PIPELINE_VERSION = "3"
 
 
 def _register_envs() -> None:

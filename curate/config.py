@@ -113,6 +113,18 @@ class DecomposeConfig:
 
     threshold: float = 0.05
     """CoACD concavity threshold (smaller = more, tighter hulls)."""
+    max_error_mm: float = 1.5
+    """Largest collision error a decomposition may have to be accepted, in mm at the normalised
+    size: ``max(p95 overshoot, largest miss)`` (``curate.mesh.decompose.measure_error``). A
+    result over it is refined (CoACD again at half the threshold, hulls merged back to
+    ``max_hulls`` where merging costs least). 0 = ``threshold`` times the largest extent
+    (2.75 mm on a 5.5 cm object), the limit before pipeline 3."""
+    input_faces: int = 2000
+    """CoACD gets the mesh decimated to at most this many faces (open3d quadric decimation,
+    kept only if it stays a watertight solid within 1% of the volume); the error is still
+    measured against the full mesh. CoACD's time grows with its input: a 16k-face YCB scan
+    took 2.5-4x as long as its 2,000-face decimation, for the same hulls (docs/collision.md).
+    0 = no decimation."""
     max_hulls: int = 32
     """Most hulls an object may have; above it CoACD is re-run with this cap."""
     timeout_s: float = 180.0

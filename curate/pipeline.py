@@ -93,39 +93,6 @@ def clip_hulls_to_bounds(hulls: list, bounds) -> tuple[list, bool]:
     return out, changed
 
 
-def thin_hulls(hulls: list, max_vertices: int) -> tuple[list, bool]:
-    """Hulls with at most ``max_vertices`` vertices each. Returns (hulls, whether any changed).
-
-    A hull over the cap keeps its six axis-extreme vertices (so the object's box is unchanged)
-    and its vertices on the ground (so it rests as the pose stage laid it), plus farthest-point
-    samples of the rest; the hull of a subset of its vertices lies inside
-    it, so thinning never makes an object bigger.
-    """
-    import numpy as np
-    import trimesh
-
-    if max_vertices <= 0:
-        return hulls, False
-    out, changed = [], False
-    for h in hulls:
-        v = np.asarray(h.vertices)
-        if len(v) <= max_vertices:
-            out.append(h)
-            continue
-        changed = True
-        # The vertices the object rests on stay too: the pose stage laid a hull face flat on
-        # the ground, and a thinned hull without it would tip onto a new face (a sphere rolls).
-        ground = np.flatnonzero(v[:, 2] <= v[:, 2].min() + 1e-5)
-        keep = list(dict.fromkeys(int(i) for i in (*v.argmin(axis=0), *v.argmax(axis=0), *ground)))
-        d = np.min(np.linalg.norm(v[:, None, :] - v[keep][None, :, :], axis=2), axis=1)
-        while len(keep) < max_vertices:
-            i = int(np.argmax(d))
-            keep.append(i)
-            d = np.minimum(d, np.linalg.norm(v - v[i], axis=1))
-        out.append(trimesh.convex.convex_hull(v[sorted(keep)]))
-    return out, changed
-
-
 def source_hashes(record: SourceRecord) -> list[dict[str, str]]:
     """sha256 of the main file and every referenced file, in a fixed order.
 
@@ -164,6 +131,56 @@ def key_for(record: SourceRecord, recipe: Recipe) -> tuple[str, list[dict[str, s
     return object_key([h["sha256"] for h in hashes], params, orientation_seed(recipe.seed, record)), hashes
 
 
+
+def collision_stage(
+    mesh: Any,
+    source_rotation: Any,
+    recipe: Recipe,
+    record_id: str,
+    *,
+    memory_bytes: int | None = None,
+    path: Any = None,
+) -> tuple[list, dict[str, Any], list[str]]:
+    """The build's collision stage: decomposition, clipping to the object's box, thinning.
+
+    Args:
+        mesh: the scaled, settled solid (``trimesh.Trimesh``, metres).
+        source_rotation: ``(3, 3)`` rotation the pose stage applied (CoACD runs in the source
+            frame, where the designer's axes are: 5x faster, half the hulls).
+        recipe: the build recipe (``[decompose]`` and the root seed).
+        record_id: the object's id; seeds CoACD and the error samples.
+        memory_bytes: address-space limit of each CoACD child, or None.
+        path: the source file, named in a rejection.
+
+    Returns:
+        ``(hulls, stats, flags)``: the hulls and stats as :func:`curate.mesh.decompose.decompose`
+        gives them, with the error re-measured when clipping or thinning changed the hulls (the
+        stats describe the hulls that are written), and the object's flags from this stage
+        (the decomposition's, then ``hulls_thinned`` / ``hulls_clipped``).
+    """
+    import numpy as np
+
+    from curate.mesh.decompose import decompose, measure_error, thin_hulls
+
+    cfg = recipe.decompose
+    hulls, cstats = decompose(
+        mesh, cfg, seed=derive_seed(recipe.seed, "coacd", record_id),
+        source_rotation=np.asarray(source_rotation), memory_bytes=memory_bytes,
+    )
+    flags = list(cstats.get("flags", []))
+    hulls, clipped = clip_hulls_to_bounds(hulls, mesh.bounds)
+    if not hulls:
+        raise StageError("collision", f"{path or record_id}: no hull left inside the object's box")
+    hulls, thinned = thin_hulls(hulls, cfg.max_hull_vertices)
+    if thinned:
+        flags.append("hulls_thinned")
+    if clipped:
+        flags.append("hulls_clipped")
+    if clipped or thinned:
+        cstats.update(measure_error(mesh, hulls, cfg.error_samples, derive_seed(recipe.seed, "hull-error", record_id)))
+        cstats["hull_count"] = len(hulls)
+    return hulls, cstats, flags
+
 def run_stages(
     record: SourceRecord,
     recipe: Recipe,
@@ -174,7 +191,6 @@ def run_stages(
     import numpy as np
 
     from curate.caps import ObjectTimeout, child_memory_limit, is_out_of_memory
-    from curate.mesh.decompose import decompose
     from curate.mesh.descriptors import geometric_descriptors
     from curate.mesh.inertia import mass_properties
     from curate.mesh.load import load_mesh
@@ -232,29 +248,9 @@ def run_stages(
         times["inertia"] = time.perf_counter() - t
 
         t = enter("collision")
-        # CoACD cuts along axis-aligned planes, so it runs in the source frame (where the
-        # designer's axes are) and its hulls are turned back: 5x faster, half the hulls.
-        hulls, cstats = decompose(
-            mesh, recipe.decompose, seed=derive_seed(recipe.seed, "coacd", record.id),
-            source_rotation=np.asarray(pose_info["rotation"]),
-            memory_bytes=child_memory_limit(recipe.limits),
-        )
-        flags += [f for f in cstats.get("flags", []) if f not in flags]
-        hulls, clipped = clip_hulls_to_bounds(hulls, mesh.bounds)
-        if not hulls:
-            raise StageError("collision", f"{record.path}: no hull left inside the object's box")
-        hulls, thinned = thin_hulls(hulls, recipe.decompose.max_hull_vertices)
-        if thinned:
-            flags.append("hulls_thinned")
-        if clipped:
-            flags.append("hulls_clipped")
-        if clipped or thinned:
-            from curate.mesh.decompose import measure_error
-
-            # The recorded error must describe the hulls that are written, not CoACD's.
-            cstats.update(measure_error(mesh, hulls, recipe.decompose.error_samples,
-                                        derive_seed(recipe.seed, "hull-error", record.id)))
-            cstats["hull_count"] = len(hulls)
+        hulls, cstats, cflags = collision_stage(mesh, np.asarray(pose_info["rotation"]), recipe, record.id,
+                                                memory_bytes=child_memory_limit(recipe.limits), path=record.path)
+        flags += [f for f in cflags if f not in flags]
         times["collision"] = time.perf_counter() - t
 
         t = enter("write")

@@ -194,10 +194,93 @@ def test_too_many_hulls_are_capped():
         mesh, cfg, seed=3, source_rotation=np.eye(3), max_p95_error_mm=50.0
     )
     assert len(hulls) <= 2 and stats["hull_count"] == len(hulls)
-    assert {"coacd_capped", "hulls_merged"} & set(stats["flags"])
+    assert "hulls_merged" in stats["flags"]
     labels = [a["label"] for a in stats["attempts"]]
-    assert labels[:2] == ["off", "off-capped"]
-    assert stats["attempts"][1]["params"]["max_convex_hull"] == 2
+    # Merged here, without a second CoACD run; the kept result is measured after merging.
+    assert labels == ["off", "off-merged"] and stats["chosen"] == "off-merged"
+    assert stats["attempts"][0]["hull_count"] > 2 and stats["attempts"][1]["merged_from"] > 2
+    assert stats["attempts"][1]["hull_count"] == 2
+
+
+def test_over_the_limit_refines_instead_of_retrying():
+    """A usable result over the error limit gets the finer run (half the threshold), not the
+    crash retries (another draw of the same run) nor the remesh fallbacks."""
+    mesh = _pybullet_solid("random_urdfs/000/000.obj")
+    cfg = DecomposeConfig()
+    hulls, stats = dec.decompose(mesh, cfg, seed=3, source_rotation=np.eye(3), max_p95_error_mm=1e-6)
+    labels = [a["label"] for a in stats["attempts"]]
+    assert labels[:2] == ["off", "off-fine"] and not {"off-f32", "off-pca", "remesh", "coarse"} & set(labels)
+    assert stats["attempts"][1]["params"]["threshold"] == pytest.approx(cfg.threshold / 2)
+    # Nothing reaches a 1 nm limit: the most accurate result is kept and flagged.
+    assert "coacd_high_error" in stats["flags"] and stats["hull_count"] == len(hulls) <= cfg.max_hulls
+
+
+def test_error_limit_comes_from_the_config():
+    mesh = _pybullet_solid("random_urdfs/000/000.obj")
+    _, strict = dec.decompose(mesh, DecomposeConfig(max_error_mm=1e-6), seed=3, source_rotation=np.eye(3))
+    assert "off-fine" in [a["label"] for a in strict["attempts"]]
+    _, loose = dec.decompose(mesh, DecomposeConfig(max_error_mm=5.0), seed=3, source_rotation=np.eye(3))
+    assert [a["label"] for a in loose["attempts"]] == ["off"]
+
+
+def test_large_input_is_decimated_for_coacd_and_measured_in_full():
+    """A 4,096-face torus: CoACD gets at most input_faces faces, the error is measured against
+    the full mesh and stays within the limit."""
+    torus = _resting(trimesh.creation.torus(0.02, 0.008, major_sections=64, minor_sections=32))
+    small = dec.decimate_solid(torus, 2000)
+    assert small is not None and len(small.faces) <= 2000 and small.is_watertight
+    assert dec.decimate_solid(torus, 8000) is None  # small enough already
+    cfg = DecomposeConfig()
+    hulls, stats = dec.decompose(torus, cfg, seed=2, source_rotation=np.eye(3))
+    assert stats["attempts"][0]["input_faces"] <= 2000
+    assert max(stats["p95_error_mm"], stats["miss_max_mm"]) <= cfg.max_error_mm
+    assert 4 <= len(hulls) <= cfg.max_hulls
+    _, full = dec.decompose(torus, dataclasses.replace(cfg, input_faces=0), seed=2, source_rotation=np.eye(3))
+    assert full["attempts"][0]["input_faces"] == len(torus.faces)
+
+
+def _bowl() -> trimesh.Trimesh:
+    """A hemispherical shell, 5.5 cm across with a 1.5 mm wall: a YCB bowl's hard case."""
+    outer = trimesh.creation.icosphere(subdivisions=4, radius=0.0275)
+    inner = trimesh.creation.icosphere(subdivisions=4, radius=0.026)
+    shell = trimesh.boolean.difference([outer, inner], engine="manifold")
+    lower = trimesh.creation.box(bounds=[[-0.03, -0.03, -0.03], [0.03, 0.03, 0.0]])
+    return _resting(trimesh.boolean.intersection([shell, lower], engine="manifold"))
+
+
+def test_unfaithful_decimation_is_refused():
+    """Decimated far below its detail the bowl's faces cut across its curve: refused, so
+    CoACD gets the full mesh."""
+    bowl = _bowl()
+    assert dec.decimate_solid(bowl, 40) is None
+    kept = dec.decimate_solid(bowl, 2000)
+    assert kept is not None and len(kept.faces) <= 8000 and kept.is_watertight
+
+
+def test_hulls_are_thinned_before_they_are_measured():
+    sphere = _resting(trimesh.creation.icosphere(subdivisions=3, radius=0.02))
+    cfg = DecomposeConfig()
+    hulls, stats = dec.decompose(sphere, cfg, seed=1)
+    assert stats["method"] == "convex" and "hulls_thinned" in stats["flags"]
+    assert len(hulls[0].vertices) <= cfg.max_hull_vertices
+    # The stats describe the thinned hull, which lies inside the sphere: the miss is > 0.
+    assert stats["miss_max_mm"] > 0 and stats["p95_error_mm"] < 0.01
+
+
+def test_error_driven_merge_beats_the_volume_merge_on_a_bowl():
+    """The bowl cut into 24 sectors, merged to 8: pairing by the error each merge adds keeps
+    the shell tighter than pairing by the volume it adds."""
+    bowl = _bowl()
+    v = bowl.vertices
+    angle = np.mod(np.arctan2(v[:, 1] - v[:, 1].mean(), v[:, 0] - v[:, 0].mean()), 2 * np.pi)
+    sector = np.minimum((angle / (2 * np.pi) * 24).astype(int), 23)
+    pieces = [dec._clean_hull(v[sector == k]) for k in range(24)]
+    by_volume = dec.merge_hulls(pieces, 8)
+    by_error = dec.merge_hulls(pieces, 8, mesh=bowl)
+    assert len(by_volume) == len(by_error) == 8
+    e_volume = dec._score(dec.measure_error(bowl, by_volume, 4000, 0))
+    e_error = dec._score(dec.measure_error(bowl, by_error, 4000, 0))
+    assert e_error <= e_volume
 
 
 def test_merge_hulls_joins_the_cheapest_pair():
@@ -229,7 +312,11 @@ def test_error_metric_matches_geometry():
 def test_ladder_settings():
     cfg = DecomposeConfig(threshold=0.05, preprocess_resolution=30)
     rungs = {r.label: r.params for r in dec.ladder(cfg, seed=2**62 + 5)}
-    assert list(rungs) == ["off", "off-f32", "off-pca", "remesh", "coarse"]
+    assert list(rungs) == ["off", "off-f32", "off-pca", "off-fine", "remesh", "coarse"]
+    roles = [r.role for r in dec.ladder(cfg, 0)]
+    assert roles == ["plain", "retry", "retry", "refine", "fallback", "fallback"]
+    assert rungs["off-fine"]["threshold"] == pytest.approx(cfg.threshold / 2)
+    assert rungs["off-fine"]["preprocess_mode"] == "off"
     assert rungs["off"]["preprocess_mode"] == "off" and not rungs["off"]["pca"]
     assert rungs["off-pca"]["pca"] and not rungs["remesh"]["pca"]
     assert [r.label for r in dec.ladder(cfg, 0, source_frame=False)][:3] == [
@@ -237,7 +324,7 @@ def test_ladder_settings():
         "off",
         "off-f32",
     ]
-    assert [r.rounding for r in dec.ladder(cfg, 0)] == ["grid", "float32", "grid", "grid", "grid"]
+    assert [r.rounding for r in dec.ladder(cfg, 0)] == ["grid", "float32", "grid", "grid", "grid", "grid"]
     assert rungs["remesh"]["preprocess_resolution"] == 30
     assert rungs["coarse"]["threshold"] > cfg.threshold
     assert all(0 <= r["seed"] < 2**31 for r in rungs.values())

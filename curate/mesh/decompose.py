@@ -126,31 +126,45 @@ def decompose(
     start = time.perf_counter()
     _check_solid(mesh)
     extent_mm = float(np.max(mesh.extents)) * 1000.0
-    limit_mm = (
-        float(max_p95_error_mm)
-        if max_p95_error_mm is not None
-        else max(cfg.threshold * extent_mm, 0.05)
-    )
+    if max_p95_error_mm is not None:
+        limit_mm = float(max_p95_error_mm)
+    elif cfg.max_error_mm > 0:
+        limit_mm = float(cfg.max_error_mm)
+    else:
+        limit_mm = max(cfg.threshold * extent_mm, 0.05)
     try:
         hull = _clean_hull(mesh.vertices)
     except ValueError as e:
         raise StageError("collision", f"no convex hull can be built ({e})") from e
+    convex = mesh.volume >= (1.0 - cfg.convex_tolerance) * hull.volume
+    hull, thinned = thin_hull(hull, cfg.max_hull_vertices)
+    thin_flags = ["hulls_thinned"] if thinned else []
 
-    if mesh.volume >= (1.0 - cfg.convex_tolerance) * hull.volume:
+    if convex:
         quality = measure_error(mesh, [hull], cfg.error_samples, seed)
-        stats = _stats("convex", [hull], quality, [], [], start)
+        stats = _stats("convex", [hull], quality, [], thin_flags, start)
         stats["chosen"] = "convex"
         return [hull], stats
 
     job = _Job(mesh, source_rotation, cfg, seed, limit_mm, budget_s, memory_bytes)
     candidates: list[_Candidate] = []
     chosen: _Candidate | None = None
+    # What the plain runs gave: "failed" (crashed, timed out, nothing usable) or "over" (usable,
+    # over the error limit). Retries redraw after a failure and a refinement follows a result
+    # that was only too coarse; the remesh fallbacks run only while nothing usable exists.
+    plain = "failed"
     for rung in ladder(cfg, seed, source_frame=source_rotation is not None):
+        if (rung.role == "retry" and plain != "failed") or (rung.role == "refine" and plain != "over"):
+            continue
+        if rung.role == "fallback" and candidates:
+            continue
         cand = job.attempt(rung)
         if cand is None:
             continue
+        if rung.role in ("plain", "retry"):
+            plain = "over"
         if len(cand.hulls) > cfg.max_hulls:
-            cand = job.cap(cand, rung)
+            cand = job.cap(cand)
         candidates.append(cand)
         if _within(cand.quality, limit_mm):
             chosen = cand
@@ -158,7 +172,7 @@ def decompose(
 
     if chosen is None:
         hull_quality = measure_error(mesh, [hull], cfg.error_samples, seed)
-        candidates.append(_Candidate("hull", [hull], hull_quality, ["hull_fallback"]))
+        candidates.append(_Candidate("hull", [hull], hull_quality, ["hull_fallback", *thin_flags]))
         # Most accurate first; fewer hulls break ties so the plain hull wins an equal race.
         chosen = min(candidates, key=lambda c: (_score(c.quality), len(c.hulls)))
         if chosen.label != "hull":
@@ -182,6 +196,10 @@ class Rung(NamedTuple):
     source frame, none otherwise) or ``"float32"``. CoACD is chaotic in its exact input: the
     same solid that segfaults at one rounding decomposes in 0.7 s at another, so the second
     rung is the same run on a slightly different input."""
+    role: str = "plain"
+    """``"plain"``: the first run; ``"retry"``: another draw, run only when the plain runs so
+    far failed (crash, timeout, nothing usable); ``"refine"``: a finer run, only when the plain
+    result was usable but over the error limit; ``"fallback"``: always, until one is within it."""
 
 
 def ladder(cfg: DecomposeConfig, seed: int, source_frame: bool = True) -> list[Rung]:
@@ -212,10 +230,18 @@ def ladder(cfg: DecomposeConfig, seed: int, source_frame: bool = True) -> list[R
         "mcts_max_depth": max(int(cfg.mcts_max_depth) - 1, 1),
         "preprocess_resolution": max(min(int(cfg.preprocess_resolution), 20), 10),
     }
-    plain = [Rung("off", off, "grid"), Rung("off-f32", off, "float32")]
-    pca = [Rung("off-pca", {**off, "pca": True}, "grid")]
-    first = plain + pca if source_frame else pca + plain
-    return [*first, Rung("remesh", remesh, "grid"), Rung("coarse", coarse, "grid")]
+    # Half the concavity bound: CoACD cuts more where the shape is concave, so the extra hulls
+    # go where the error was; merging brings them back under max_hulls where that costs least.
+    fine = {**off, "threshold": max(0.5 * float(cfg.threshold), 0.01)}
+    if source_frame:
+        first = [Rung("off", off, "grid"), Rung("off-f32", off, "float32", "retry"),
+                 Rung("off-pca", {**off, "pca": True}, "grid", "retry")]
+    else:
+        first = [Rung("off-pca", {**off, "pca": True}, "grid"), Rung("off", off, "grid", "retry"),
+                 Rung("off-f32", off, "float32", "retry")]
+        fine = {**fine, "pca": True}
+    return [*first, Rung("off-fine", fine, "grid", "refine"), Rung("remesh", remesh, "grid", "fallback"),
+            Rung("coarse", coarse, "grid", "fallback")]
 
 
 def run_coacd(
@@ -425,35 +451,195 @@ def measure_error(
     }
 
 
-def merge_hulls(hulls: list[trimesh.Trimesh], max_hulls: int) -> list[trimesh.Trimesh]:
+_MERGE_REACH = 0.02
+"""Hulls whose boxes are farther apart than this share of the object's size are not paired."""
+
+
+def merge_hulls(
+    hulls: list[trimesh.Trimesh],
+    max_hulls: int,
+    max_vertices: int = 0,
+    mesh: trimesh.Trimesh | None = None,
+) -> list[trimesh.Trimesh]:
     """Greedily merge pairs of hulls until at most ``max_hulls`` remain.
 
-    Each step merges the pair whose joint hull adds the least volume over the two parts, so
-    the collision shape grows where it grows least. Deterministic: ties go to the lowest pair.
+    Each step merges the pair whose joint hull costs least: with ``mesh``, the farthest its new
+    surface (the part of the joint hull outside both parts) sticks out of the mesh, which is
+    the error ``measure_error`` charges; without it, the volume it adds. Merging by the error
+    keeps the hulls where the shape needs them (a bowl's 55 CoACD hulls merged to 32: 1.39 mm
+    against 1.77 mm by volume; docs/collision.md). Only neighbours are paired (boxes less than
+    ``_MERGE_REACH`` of the object's size apart; every pair when no neighbours are left):
+    CoACD's parts share their cut planes, so neighbours touch, and a 57-hull Rubik's cube
+    merged 4x faster than with every pair in reach of every other. Merged hulls
+    are thinned to ``max_vertices`` (0 = no limit). Deterministic: ties go to the lowest pair.
+
+    Args:
+        hulls: convex hulls (closed ``trimesh.Trimesh``), metres.
+        max_hulls: how many may remain.
+        max_vertices: vertex cap of a merged hull (``thin_hull``), 0 = none.
+        mesh: the solid the hulls approximate, for the error-driven cost.
     """
     from scipy.spatial import ConvexHull
 
+    if len(hulls) <= max(int(max_hulls), 1):
+        return hulls
     points = [np.asarray(h.vertices, dtype=np.float64) for h in hulls]
     volumes = [float(h.volume) for h in hulls]
+    planes = [_planes(h) for h in hulls]
+    lo = [p.min(axis=0) for p in points]
+    hi = [p.max(axis=0) for p in points]
+    reach = _MERGE_REACH * float(np.ptp(np.vstack(points), axis=0).max())
+    distance = _surface_distance(mesh) if mesh is not None else None
+
+    def near(i: int, j: int) -> bool:
+        gap = np.maximum(lo[i] - hi[j], lo[j] - hi[i])
+        return bool(np.all(gap <= reach))
+
+    def costs(pairs: list[tuple[int, int]]) -> dict[tuple[int, int], float]:
+        if distance is None:
+            return {(i, j): float(ConvexHull(np.vstack([points[i], points[j]])).volume) - volumes[i] - volumes[j]
+                    for i, j in pairs}
+        # One distance query for every pair's new surface: the per-call overhead dominates
+        # when each pair asks for a few hundred points.
+        new, owner = [], []
+        for n, (i, j) in enumerate(pairs):
+            pts = _new_surface(np.vstack([points[i], points[j]]), planes[i], planes[j])
+            new.append(pts)
+            owner.append(np.full(len(pts), n))
+        out = np.zeros(len(pairs))
+        if new and sum(len(x) for x in new):
+            d = distance(np.vstack(new))
+            np.maximum.at(out, np.concatenate(owner), np.clip(d, 0.0, None))
+        return {pair: float(c) for pair, c in zip(pairs, out)}
+
     alive = list(range(len(points)))
-
-    def cost(i: int, j: int) -> float:
-        joint = np.vstack([points[i], points[j]])
-        return float(ConvexHull(joint).volume) - volumes[i] - volumes[j]
-
-    pair_cost = {(i, j): cost(i, j) for a, i in enumerate(alive) for j in alive[a + 1 :]}
+    pair_cost = costs([(i, j) for a, i in enumerate(alive) for j in alive[a + 1 :] if near(i, j)])
     while len(alive) > max(int(max_hulls), 1):
+        if not pair_cost:
+            pair_cost = costs([(i, j) for a, i in enumerate(alive) for j in alive[a + 1 :]])
         (i, j), _ = min(pair_cost.items(), key=lambda kv: (kv[1], kv[0]))
-        merged = np.vstack([points[i], points[j]])
-        points.append(merged)
-        volumes.append(float(ConvexHull(merged).volume))
+        joint = np.vstack([points[i], points[j]])
+        ch = ConvexHull(joint)
+        points.append(joint[ch.vertices])
+        volumes.append(float(ch.volume))
+        planes.append((ch.equations[:, :3], ch.equations[:, 3]))
+        lo.append(np.minimum(lo[i], lo[j]))
+        hi.append(np.maximum(hi[i], hi[j]))
         k = len(points) - 1
         alive = [a for a in alive if a not in (i, j)]
         pair_cost = {p: c for p, c in pair_cost.items() if i not in p and j not in p}
-        for a in alive:
-            pair_cost[(a, k)] = cost(a, k)
+        pair_cost.update(costs([(a, k) for a in alive if near(a, k)]))
         alive.append(k)
-    return _order([_clean_hull(points[a]) for a in alive])
+    out = [hulls[a] if a < len(hulls) else thin_hull(_clean_hull(points[a]), max_vertices)[0] for a in alive]
+    return _order(out)
+
+
+def _new_surface(joint: np.ndarray, planes_a: tuple[np.ndarray, np.ndarray],
+                 planes_b: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Sample points ``(k, 3)`` on the hull of ``joint (n, 3)`` that lie outside both parts: face
+    centroids and edge midpoints, where a joint hull bulges farthest from its parts (centroids
+    alone ranked the pairs worse: a YCB bowl merged to 1.62 mm instead of 1.41)."""
+    from scipy.spatial import ConvexHull
+
+    tri = joint[ConvexHull(joint).simplices]
+    pts = np.vstack([tri.mean(axis=1), 0.5 * (tri[:, 0] + tri[:, 1]), 0.5 * (tri[:, 1] + tri[:, 2]),
+                     0.5 * (tri[:, 0] + tri[:, 2])])
+    outside = np.minimum(*((pts @ n.T + o).max(axis=1) for n, o in (planes_a, planes_b)))
+    return pts[outside > _INSIDE_EPS]
+
+
+def _surface_distance(mesh: trimesh.Trimesh):  # noqa: ANN202 - a closure over an open3d scene
+    """A function of points ``(k, 3)`` giving their signed distance to ``mesh`` (> 0 outside)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)),
+    )
+
+    def distance(pts: np.ndarray) -> np.ndarray:
+        q = o3d.core.Tensor(np.asarray(pts, dtype=np.float32))
+        return scene.compute_signed_distance(q, nthreads=1).numpy().astype(np.float64)
+
+    return distance
+
+
+def thin_hull(hull: trimesh.Trimesh, max_vertices: int) -> tuple[trimesh.Trimesh, bool]:
+    """The hull with at most ``max_vertices`` vertices; (hull, whether it changed).
+
+    A hull over the cap keeps its six axis-extreme vertices (so the object's box is unchanged)
+    and its vertices on the ground (so it rests as the pose stage laid it), plus farthest-point
+    samples of the rest. The hull of a subset of its vertices lies inside it, so thinning never
+    makes an object bigger. A thinned hull carries ``metadata["thinned"] = True``.
+    """
+    v = np.asarray(hull.vertices)
+    if max_vertices <= 0 or len(v) <= max_vertices:
+        return hull, False
+    # The vertices the object rests on stay too: the pose stage laid a hull face flat on the
+    # ground, and a thinned hull without it would tip onto a new face (a sphere rolls).
+    ground = np.flatnonzero(v[:, 2] <= v[:, 2].min() + 1e-5)
+    keep = list(dict.fromkeys(int(i) for i in (*v.argmin(axis=0), *v.argmax(axis=0), *ground)))
+    d = np.min(np.linalg.norm(v[:, None, :] - v[keep][None, :, :], axis=2), axis=1)
+    while len(keep) < max_vertices:
+        i = int(np.argmax(d))
+        keep.append(i)
+        d = np.minimum(d, np.linalg.norm(v - v[i], axis=1))
+    out = trimesh.convex.convex_hull(v[sorted(keep)])
+    out.metadata["thinned"] = True
+    return out, True
+
+
+def thin_hulls(hulls: list[trimesh.Trimesh], max_vertices: int) -> tuple[list[trimesh.Trimesh], bool]:
+    """:func:`thin_hull` on each hull; (hulls, whether any changed)."""
+    out = [thin_hull(h, max_vertices) for h in hulls]
+    return [h for h, _ in out], any(c for _, c in out)
+
+
+# A decimated vertex or face centre may lie this share of the largest extent off the full mesh
+# (0.28 mm on a 5.5 cm object, a fifth of the 1.5 mm error budget).
+_DECIMATE_TOLERANCE = 0.005
+
+
+def decimate_solid(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh | None:
+    """``mesh`` decimated for CoACD's input, or None when it has at most ``max_faces`` faces
+    already or no decimation is faithful.
+
+    Tries ``max_faces``, then twice and four times as many, and keeps the first that is a
+    watertight, consistently wound solid whose every vertex and face centre lies within
+    ``_DECIMATE_TOLERANCE`` of the full mesh's surface (the centres catch faces that cut
+    across a curve between vertices that lie on it). CoACD's time grows with its input's
+    size while its hulls depend on the shape: open3d's quadric decimation of 16k-face YCB scans
+    to 2,000 faces stays within 0.3 mm of the surface on a 5.5 cm object. Thin walls and plates
+    lose volume that way (a skillet lid 8%, a bowl 4%), so volume is only a loose sanity
+    bound (20%); the hulls are always measured against the full mesh (``measure_error``).
+    """
+    if max_faces <= 0 or len(mesh.faces) <= max_faces:
+        return None
+    import open3d as o3d
+
+    full = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, dtype=np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, dtype=np.int32)),
+    )
+    distance = _surface_distance(mesh)
+    tolerance = _DECIMATE_TOLERANCE * float(np.max(mesh.extents))
+    target = int(max_faces)
+    while target < len(mesh.faces):
+        om = full.simplify_quadric_decimation(target)
+        # Not processed: merging vertices that decimation left at one position would join
+        # surfaces it kept apart (non-manifold edges where a thin wall folded).
+        out = trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=False)
+        out.update_faces(out.nondegenerate_faces())
+        out.remove_unreferenced_vertices()
+        if (len(out.faces) >= 4 and out.is_watertight and out.is_winding_consistent and out.volume > 0
+                and abs(out.volume / float(mesh.volume) - 1.0) <= 0.2
+                and float(np.abs(distance(np.vstack([out.vertices, out.triangles_center]))).max()) <= tolerance):
+            return out
+        target *= 2
+        if target > 4 * int(max_faces):
+            break
+    return None
 
 
 class _Job:
@@ -478,7 +664,10 @@ class _Job:
         self.cpu_used = 0.0
         self.memory_bytes = memory_bytes
         self.back: np.ndarray | None = None
-        verts = np.asarray(mesh.vertices, dtype=np.float64)
+        small = decimate_solid(mesh, int(cfg.input_faces))
+        self.input_faces = len((small if small is not None else mesh).faces)
+        src = small if small is not None else mesh
+        verts = np.asarray(src.vertices, dtype=np.float64)
         self.rotated = False
         if source_rotation is not None:
             r = np.asarray(source_rotation, dtype=np.float64).reshape(3, 3)
@@ -490,7 +679,7 @@ class _Job:
                 self.back = r
                 self.rotated = True
         self.verts = verts
-        self.faces = np.asarray(mesh.faces)
+        self.faces = np.asarray(src.faces)
 
     def work(self, rounding: str) -> trimesh.Trimesh:
         """The mesh as CoACD gets it for one rung."""
@@ -507,7 +696,8 @@ class _Job:
     def attempt(self, rung: Rung) -> _Candidate | None:
         label, params = rung.label, rung.params
         t0 = time.perf_counter()
-        record: dict[str, Any] = {"label": label, "params": dict(params), "rounding": rung.rounding}
+        record: dict[str, Any] = {"label": label, "params": dict(params), "rounding": rung.rounding,
+                                  "input_faces": self.input_faces}
         left = self.budget - self.cpu_used
         if left < 1.0:
             record.update(outcome="skipped: the decomposition CPU-time budget is spent", seconds=0.0)
@@ -524,45 +714,46 @@ class _Job:
             hulls, dropped = self._hulls(parts)
             if not hulls:
                 record["outcome"] = f"no usable hulls ({len(parts)} degenerate parts)"
+            elif len(hulls) > self.cfg.max_hulls:
+                # Brought down to the cap and measured by cap(); measuring it here would be
+                # wasted on hulls that are never written.
+                record.update(hull_count=len(hulls), dropped_parts=dropped, outcome="ok, over the hull cap")
+                cand = _Candidate(label, hulls, {})
             else:
-                quality = measure_error(self.mesh, hulls, self.cfg.error_samples, self.seed)
-                record.update(hull_count=len(hulls), dropped_parts=dropped, **quality)
-                if not _within(quality, self.limit_mm):
-                    record["outcome"] = (
-                        f"over the error limit ({_score(quality):.3f} mm > {self.limit_mm:.3f} mm)"
-                    )
-                cand = _Candidate(label, hulls, quality)
+                cand = self._measured(label, hulls, record)
+                record["dropped_parts"] = dropped
         record["seconds"] = time.perf_counter() - t0
         self.attempts.append(record)
         return cand
 
-    def cap(self, cand: _Candidate, rung: Rung) -> _Candidate:
-        """Bring a result over ``max_hulls`` down to the cap: CoACD's own cap, else merging."""
+    def _measured(self, label: str, hulls: list[trimesh.Trimesh], record: dict[str, Any],
+                  flags: list[str] | None = None) -> _Candidate:
+        """Measure ``hulls`` into ``record`` (its outcome says when over the limit)."""
+        quality = measure_error(self.mesh, hulls, self.cfg.error_samples, self.seed)
+        record.update(hull_count=len(hulls), **quality)
+        if not _within(quality, self.limit_mm):
+            record["outcome"] = f"over the error limit ({_score(quality):.3f} mm > {self.limit_mm:.3f} mm)"
+        thinned = any(h.metadata.get("thinned") for h in hulls)
+        return _Candidate(label, hulls, quality, [*(flags or []), *(["hulls_thinned"] if thinned else [])])
+
+    def cap(self, cand: _Candidate) -> _Candidate:
+        """Bring a result over ``max_hulls`` down to the cap by merging its hulls, the pairs
+        that add the least error first (:func:`merge_hulls`).
+
+        Merging keeps the hulls where the shape needs them and costs no CoACD run. CoACD's own
+        cap (``max_convex_hull``) was the first choice before pipeline 3; on the two meshes
+        where both were measured it was slower and less accurate (a YCB bowl 1.49 mm against
+        1.41, a KIT glass bowl 1.62 against 1.54; docs/collision.md).
+        """
         max_hulls = int(self.cfg.max_hulls)
-        capped = self.attempt(
-            Rung(
-                f"{cand.label}-capped",
-                {**rung.params, "max_convex_hull": max_hulls},
-                rung.rounding,
-            )
-        )
-        if capped is not None and len(capped.hulls) <= max_hulls:
-            capped.flags.append("coacd_capped")
-            return capped
         t0 = time.perf_counter()
-        merged = merge_hulls(cand.hulls, max_hulls)
-        quality = measure_error(self.mesh, merged, self.cfg.error_samples, self.seed)
-        self.attempts.append(
-            {
-                "label": f"{cand.label}-merged",
-                "params": {"max_hulls": max_hulls},
-                "outcome": "ok" if _within(quality, self.limit_mm) else "over the error limit",
-                "hull_count": len(merged),
-                **quality,
-                "seconds": time.perf_counter() - t0,
-            }
-        )
-        return _Candidate(f"{cand.label}-merged", merged, quality, ["hulls_merged"])
+        record: dict[str, Any] = {"label": f"{cand.label}-merged", "params": {"max_hulls": max_hulls},
+                                  "outcome": "ok", "merged_from": len(cand.hulls)}
+        merged = self._measured(record["label"], merge_hulls(cand.hulls, max_hulls, self.cfg.max_hull_vertices,
+                                                             self.mesh), record, ["hulls_merged"])
+        record["seconds"] = time.perf_counter() - t0
+        self.attempts.append(record)
+        return merged
 
     def _hulls(
         self, parts: list[tuple[np.ndarray, np.ndarray]]
@@ -588,7 +779,7 @@ class _Job:
             if h.volume < _MIN_HULL_VOLUME:
                 dropped += 1
                 continue
-            hulls.append(h)
+            hulls.append(thin_hull(h, self.cfg.max_hull_vertices)[0])
         return _order(hulls), dropped
 
 
