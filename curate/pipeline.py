@@ -291,7 +291,10 @@ def run_stages(
         vreport = verify_object(outdir / "object.urdf", norm.mass_kg, norm.box_size_m, recipe.verify)
         times["verify"] = time.perf_counter() - t
     except StageError as e:
-        return {"status": "rejected", "stage": e.stage, "reason": e.reason, "times": times}
+        # Every rejection names its file, as the cap and crash rejections below do; a stage
+        # that already named it (verify names the URDF it loaded) keeps its own wording.
+        reason = e.reason if str(record.path) in e.reason else f"{record.path}: {e.reason}"
+        return {"status": "rejected", "stage": e.stage, "reason": reason, "times": times}
     except ObjectTimeout:
         cap = recipe.limits.object_timeout_s
         return _cap_rejection(stage, f"{record.path}: over the time cap ([limits] object_timeout_s = {cap:g} s)", times)

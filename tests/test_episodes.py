@@ -84,8 +84,10 @@ def test_plain_reader_reads_every_channel(synthetic_log):
                 assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
                 assert isinstance(orjson.loads(message.data), dict)
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-        assert {"/tf", "/scene", "/action", "/reward", "/pins", "/contacts", "/object/pose",
-                "/gripper/pose", "/info", "/observation/pins", "/observation/object_feature"} <= set(counts)
+        assert {"/tf", "/scene", "/action", "/reward", "/pins", "/contacts", "/info", "/observation/vectors",
+                "/observation/pins", "/observation/object_feature"} <= set(counts)
+        # Poses are written once, on /tf; curate's reader gives /object/pose and /gripper/pose.
+        assert not {"/object/pose", "/gripper/pose", "/observation/stage"} & set(counts)
         assert counts["/action"] == 60 and counts["/info"] == 61 and counts["/scene"] == 62
         # The object feature is the same every step: written once, carried forward by readers.
         assert counts["/observation/object_feature"] == 1 and counts["/observation/pins"] == 61
@@ -96,6 +98,10 @@ def test_plain_reader_reads_every_channel(synthetic_log):
         assert [m.name for m in reader.iter_metadata()] == [schemas.METADATA_NAME]
         assert list(reader.iter_attachments()) == []  # the mesh is written once, on /scene
     assert read_metadata(synthetic_log)["env_config"] == {"grid": 4}
+    ep = read_episode(synthetic_log)
+    assert len(ep.messages("/object/pose")) == len(ep.messages("/gripper/pose")) == 61
+    assert ep.messages("/object/pose")[3]["position"] == [0.003, 0.0, 0.06]
+    assert len(ep.messages("/observation/stage")) == 1  # the same every step: written once
 
 
 def test_same_episode_same_bytes(tmp_path, synthetic_log, box_obj):
@@ -111,7 +117,8 @@ def test_json_messages_follow_their_schemas(synthetic_log):
             if channel.message_encoding == "json":
                 jsonschema.validate(orjson.loads(message.data), orjson.loads(schema.data))
                 n += 1
-    assert n > 60 * 8
+    # Every step: /observation/pins, /action, /reward, /pins, /contacts, /info (poses are on /tf).
+    assert n >= 60 * 6
 
 
 def test_foxglove_channels_decode_with_the_protobuf_decoder(synthetic_log, box_obj):

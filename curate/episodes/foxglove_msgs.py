@@ -24,7 +24,8 @@ import numpy as np
 
 DISPLAY_FACES = 2000
 """Triangle budget of the display mesh written to ``/scene``: at 2,000 triangles a YCB object
-costs about 25-30 KB of the log, and still shows its shape in Foxglove's 3D panel."""
+costs about 11-12.5 KB of the log (zstd 18; an 800-face KIT one about 5 KB), and still shows
+its shape in Foxglove's 3D panel."""
 
 MESH_GRID_M = 2.0**-14
 """Display-mesh vertex grid, about 0.06 mm."""
@@ -170,7 +171,37 @@ def _display_mesh_cached(path: str, _mtime_ns: int, _size: int, budget: int) -> 
     f = np.asarray(mesh.faces, dtype=np.int64)
     if len(f) > budget:
         v, f = _decimate(v, f, budget)
-    return snap(v, MESH_GRID_M), f, n_src
+    v, f = spatial_order(snap(v, MESH_GRID_M), f)
+    return v, f, n_src
+
+
+def spatial_order(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same mesh with its vertices in Morton (Z-curve) order of their grid cells and the
+    faces sorted by their lowest vertex (each face's own vertex order, so its winding, kept).
+
+    Neighbouring vertices then share their leading coordinate bytes and a face's indices are
+    close to its neighbours', which zstd compresses about 10 % smaller (1-2 KB of a YCB
+    object's 2,000-triangle mesh).
+
+    Args:
+        v: (n, 3) vertices.
+        f: (m, 3) vertex indices.
+
+    Returns:
+        vertices (n, 3) and faces (m, 3), renumbered.
+    """
+    if len(v) == 0:
+        return v, f
+    q = np.round((v - v.min(0)) / MESH_GRID_M).astype(np.int64)
+    key = np.zeros(len(v), dtype=np.int64)
+    for bit in range(20):  # 20 bits a coordinate: 64 m at the mesh grid, far beyond any object
+        for d in range(3):
+            key |= ((q[:, d] >> bit) & 1) << (3 * bit + d)
+    order = np.lexsort((np.arange(len(v)), key))
+    new_index = np.empty(len(v), dtype=np.int64)
+    new_index[order] = np.arange(len(v))
+    f = new_index[f]
+    return v[order], f[np.argsort(f.min(1), kind="stable")]
 
 
 def snap(x: np.ndarray, grid: float) -> np.ndarray:
@@ -181,10 +212,25 @@ def snap(x: np.ndarray, grid: float) -> np.ndarray:
 def _decimate(v: np.ndarray, f: np.ndarray, budget: int) -> tuple[np.ndarray, np.ndarray]:
     import open3d as o3d
 
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
-    m = m.simplify_quadric_decimation(target_number_of_triangles=int(budget))
+    src = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
+    m = src.simplify_quadric_decimation(target_number_of_triangles=int(budget))
     m.remove_degenerate_triangles()
     m.remove_unreferenced_vertices()
+    if len(m.triangles) > budget:
+        # Quadric decimation keeps the topology, so a mesh of high genus stops above the
+        # budget (KIT's Glassbowl as repaired: genus about 350, stuck at 3,502 triangles).
+        # Vertex clustering merges across handles; the grid grows until the mesh fits.
+        mv, mf = np.asarray(m.vertices), np.asarray(m.triangles)
+        voxel = float(np.median(np.linalg.norm(mv[mf[:, 1]] - mv[mf[:, 0]], axis=1)))
+        for _ in range(40):
+            c = src.simplify_vertex_clustering(voxel_size=voxel)
+            c.remove_degenerate_triangles()
+            c.remove_duplicated_triangles()
+            c.remove_unreferenced_vertices()
+            if len(c.triangles) <= budget:
+                m = c
+                break
+            voxel *= 1.1
     return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64)
 
 

@@ -4,6 +4,12 @@ Nothing here imports the evaluator or the simulator: a log is read on its own, a
 is recomputed from it with :mod:`curate.metrics`. Curate channels are JSON; the Foxglove
 channels (``/tf``, ``/scene``) are protobuf, decoded with ``mcap_protobuf``'s decoder into
 dicts of the same shape.
+
+The writer writes each value once (docs/episodes.md, "Size"); :func:`read_episode` puts back
+what it left out (poses from ``/tf``, the action's views, the object id from the metadata, the
+short observation parts as topics of their own) and :meth:`Episode.observation` reassembles
+parts written column by column, so readers get the messages of older logs, value for value.
+:func:`iter_messages` gives the messages as stored.
 """
 
 from __future__ import annotations
@@ -64,19 +70,26 @@ def decode_message(schema: Any, channel: Any, data: bytes) -> dict[str, Any]:
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
     """The episode's metadata record, with JSON-encoded values decoded."""
-    path = Path(path)
+    return _decode_metadata(_metadata_record(Path(path)))
+
+
+def _metadata_record(path: Path) -> dict[str, str]:
     with open(path, "rb") as fh:
         reader = _open_reader(path, fh)
         for m in reader.iter_metadata():
             if m.name == schemas.METADATA_NAME:
-                out: dict[str, Any] = {}
-                for k, v in m.metadata.items():
-                    try:
-                        out[k] = orjson.loads(v)
-                    except orjson.JSONDecodeError:
-                        out[k] = v
-                return out
+                return dict(m.metadata)
     raise LogError(f"{path}: no {schemas.METADATA_NAME!r} metadata record: not a curate episode log")
+
+
+def _decode_metadata(record: dict[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in record.items():
+        try:
+            out[k] = orjson.loads(v)
+        except orjson.JSONDecodeError:
+            out[k] = v
+    return out
 
 
 def read_display_mesh(path: str | Path) -> tuple[Any, Any, dict[str, str]] | None:
@@ -92,6 +105,29 @@ def read_display_mesh(path: str | Path) -> tuple[Any, Any, dict[str, str]] | Non
                 f = np.asarray(tri["indices"], dtype=np.int64).reshape(-1, 3)
                 return v, f, {kv["key"]: kv["value"] for kv in e["metadata"]}
     return None
+
+
+def apply_part(value: Any, message: dict[str, Any], where: str = "observation part") -> Any:
+    """An observation part after one ``/observation/<part>`` message, as a float32 array of the
+    message's ``shape``.
+
+    A message without ``columns`` holds the whole part (``data`` row-major) and replaces
+    ``value``. One with ``columns`` (a 2-D part, shape (rows, cols)) holds only those columns,
+    one after another (``len(columns) * rows`` values); the others keep their values from
+    ``value``, the part as it was before (None if nothing was read yet: a LogError).
+    """
+    import numpy as np
+
+    shape = tuple(message["shape"])
+    data = np.asarray(message["data"], dtype=np.float32)
+    cols = message.get("columns")
+    if cols is None:
+        return data.reshape(shape)
+    if value is None or value.shape != shape:
+        raise LogError(f"{where}: columns {cols} of a part not written whole before")
+    out = value.copy()
+    out[:, cols] = data.reshape(len(cols), shape[0]).T
+    return out
 
 
 @dataclass
@@ -117,20 +153,20 @@ class Episode:
         Raises:
             LogError: a part has no message up to ``step`` (or the log holds no observations).
         """
-        import numpy as np
-
         out: dict[str, Any] = {}
         for topic, msgs in self.topics.items():
-            if not topic.startswith(schemas.OBSERVATION_PREFIX):
+            if not topic.startswith(schemas.OBSERVATION_PREFIX) or topic == schemas.OBSERVATION_VECTORS:
                 continue
-            last = None
+            value = None
+            part = ""
             for m in msgs:
                 if m["step"] > step:
                     break
-                last = m
-            if last is None:
+                value = apply_part(value, m, f"{self.path}: {topic} at step {m['step']}")
+                part = m["part"]
+            if value is None:
                 raise LogError(f"{self.path}: no {topic} message up to step {step}")
-            out[last["part"]] = np.asarray(last["data"], dtype=np.float32).reshape(last["shape"])
+            out[part] = value
         if not out:
             raise LogError(f"{self.path}: no observation messages read")
         return out
@@ -152,12 +188,126 @@ class Episode:
 
 
 def read_episode(path: str | Path, topics: Iterable[str] | None = None) -> Episode:
-    """Decode a whole episode log (or only ``topics``)."""
+    """Decode a whole episode log (or only ``topics``).
+
+    Fields the writer leaves out because they are in the file already are filled in, so every
+    message has the fields of its schema whichever version wrote the log:
+
+    - ``/motion``: the object and gripper poses (``object_position``, ``object_quaternion``,
+      ``gripper_position``, ``gripper_quaternion``, world frame, float64 exact) from the
+      ``/tf`` message the writer logs right after each one, at the same log time (``/tf`` is
+      read for that even when ``topics`` leaves it out);
+    - ``/action``: ``pin_targets_m`` (``action[:-2]``), ``chi1`` and ``chi2`` (the last two, as
+      the float64 value of the float32);
+    - ``/info``: ``object_id`` and ``dataset`` from the metadata record;
+    - ``/object/pose`` and ``/gripper/pose`` (``step``, ``t``, ``position``, ``quaternion``) of
+      every control step, from the ``/tf`` message the writer logs right after its ``/info``
+      message, at the same log time (both are read for that), when the log has no such
+      channels of its own.
+
+    The short observation parts, which share one ``/observation/vectors`` message a step, come
+    out as before, one ``/observation/<part>`` list each (``step``, ``t``, ``part``, ``shape``,
+    ``data``); ``/observation/vectors`` itself is kept only when ``topics`` names it.
+    """
     path = Path(path)
-    ep = Episode(path=path, metadata=read_metadata(path))
-    for topic, _schema, _t, msg in iter_messages(path, topics):
-        ep.topics.setdefault(topic, []).append(msg)
+    record = _metadata_record(path)
+    ep = Episode(path=path, metadata=_decode_metadata(record))
+    constant = {k: record[k] for k in schemas.INFO_FROM_METADATA if k in record}
+    want = None if topics is None else set(topics)
+    poses = not ({"/object/pose", "/gripper/pose"} & _channel_topics(path)) and (
+        want is None or bool({"/object/pose", "/gripper/pose"} & want))
+    read = None if want is None else set(want)
+    if read is not None:
+        if "/motion" in read:
+            read.add("/tf")
+        if poses:
+            read |= {"/tf", "/info"}
+        if any(x.startswith(schemas.OBSERVATION_PREFIX) for x in read):
+            read.add(schemas.OBSERVATION_VECTORS)
+    pending: dict[int, list[dict[str, Any]]] = {}
+    steps: dict[int, dict[str, Any]] = {}  # log time -> stamp of the /info whose /tf is next
+    parts: dict[str, Any] = {}  # observation topic -> its part so far, as the JSON's doubles
+    for topic, _schema, t, msg in iter_messages(path, sorted(read) if read is not None else None):
+        if topic.startswith(schemas.OBSERVATION_PREFIX) and "part" in msg:
+            msg = _whole_part(parts, topic, msg, path)
+        elif topic == schemas.OBSERVATION_VECTORS:
+            for name, data in msg["parts"].items():
+                part = schemas.OBSERVATION_PREFIX + name
+                if want is None or part in want:
+                    ep.topics.setdefault(part, []).append(
+                        {"step": msg["step"], "t": msg["t"], "part": name, "shape": [len(data)], "data": data})
+            if want is None or topic not in want:
+                continue
+        elif topic == "/motion" and "object_position" not in msg:
+            pending.setdefault(t, []).append(msg)
+        elif topic == "/tf" and pending.get(t):
+            _fill_motion_pose(pending[t].pop(0), msg)
+        elif topic == "/tf" and t in steps:
+            stamp = steps.pop(t)
+            for frame, (p, q) in _tf_poses(msg).items():
+                if want is None or f"/{frame}/pose" in want:
+                    ep.topics.setdefault(f"/{frame}/pose", []).append({**stamp, "position": p, "quaternion": q})
+        elif topic == "/action" and "pin_targets_m" not in msg:
+            _fill_action(msg)
+        elif topic == "/info":
+            for k, v in constant.items():
+                msg.setdefault(k, v)
+            if poses:
+                steps[t] = {"step": msg["step"], "t": msg["t"]}
+        if want is None or topic in want:
+            ep.topics.setdefault(topic, []).append(msg)
     return ep
+
+
+def _whole_part(parts: dict[str, Any], topic: str, msg: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The message with the whole part in ``data`` (row-major), as an older log has it: the
+    columns of a ``columns`` message go into the part as last read. Kept as the doubles the
+    JSON text gives (not float32), so the values are those of a log written whole."""
+    import numpy as np
+
+    cols = msg.get("columns")
+    if cols is None:
+        parts[topic] = np.asarray(msg["data"], dtype=np.float64).reshape(msg["shape"])
+        return msg
+    prev = parts.get(topic)
+    if prev is None or list(prev.shape) != list(msg["shape"]):
+        raise LogError(f"{path}: {topic} at step {msg['step']}: columns of a part not written whole before")
+    value = prev.copy()
+    value[:, cols] = np.asarray(msg["data"], dtype=np.float64).reshape(len(cols), prev.shape[0]).T
+    parts[topic] = value
+    return {k: v for k, v in msg.items() if k not in ("columns", "data")} | {"data": value.reshape(-1).tolist()}
+
+
+def _fill_action(msg: dict[str, Any]) -> None:
+    import numpy as np
+
+    a = msg["action"]
+    msg["pin_targets_m"] = a[:-2]
+    # As the writer wrote them before: the float64 value of each float32.
+    msg["chi1"], msg["chi2"] = (float(x) for x in np.asarray(a[-2:], dtype=np.float32))
+
+
+def _tf_poses(tf: dict[str, Any]) -> dict[str, tuple[list[float], list[float]]]:
+    """Child frame (``object``, ``gripper``) -> (position (3,), quaternion (4,) xyzw) of a
+    decoded ``/tf`` message."""
+    out = {}
+    for x in tf.get("transforms", []):
+        if x["child_frame_id"] in ("object", "gripper"):
+            p, q = x["translation"], x["rotation"]
+            out[x["child_frame_id"]] = ([p["x"], p["y"], p["z"]], [q["x"], q["y"], q["z"], q["w"]])
+    return out
+
+
+def _fill_motion_pose(motion: dict[str, Any], tf: dict[str, Any]) -> None:
+    for frame, (p, q) in _tf_poses(tf).items():
+        motion[f"{frame}_position"] = p
+        motion[f"{frame}_quaternion"] = q
+
+
+def _channel_topics(path: Path) -> set[str]:
+    with open(path, "rb") as fh:
+        summary = _open_reader(path, fh).get_summary()
+        return {c.topic for c in summary.channels.values()} if summary is not None else set()
 
 
 def expand_logs(paths: Iterable[str | Path]) -> list[Path]:

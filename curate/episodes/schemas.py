@@ -37,13 +37,29 @@ STAMP = {"step": INT, "t": NUM}
 """Every curate message carries the env step (0 = reset) and the sim time in seconds."""
 
 OBS_PART = obj(
-    {**STAMP, "part": STR, "shape": arr(INT), "data": arr(NUM)},
+    {**STAMP, "part": STR, "shape": arr(INT), "data": arr(NUM), "columns": arr(INT)},
+    required=["step", "t", "part", "shape", "data"],
     title="curate.ObservationPart",
 )
+"""Without ``columns``: the whole part, ``data`` row-major. With ``columns`` (a 2-D part,
+only the columns that changed): ``data`` holds those columns one after another, each
+``shape[0]`` values; the other columns are as last written."""
+OBS_VECTORS = obj(
+    {**STAMP, "parts": {"type": "object", "additionalProperties": arr(NUM)}},
+    title="curate.ObservationVectors",
+)
+"""The short 1-D observation parts (at most :data:`VECTOR_PART_MAX` values: the object's and
+the gripper's positions and quaternions, ``stage``, ``step``) that changed at a step, in one
+message: part name -> its values (float32). A part missing from ``parts`` is as last written."""
+VECTOR_PART_MAX = 64
 ACTION = obj(
     {**STAMP, "action": arr(NUM, 34), "pin_targets_m": arr(NUM), "chi1": NUM, "chi2": NUM},
+    required=["step", "t", "action"],
     title="curate.Action",
 )
+"""The 34 action values. ``pin_targets_m`` (``action[:-2]``), ``chi1`` and ``chi2`` (the last two)
+are views of them: logs written before they were left out carry them, and the reader fills
+them in for the others."""
 REWARD = obj(
     {**STAMP, "reward": NUM, "r_grasp": NUM, "r_effici": NUM, "return": NUM},
     title="curate.Reward",
@@ -80,9 +96,14 @@ INFO = obj(
         "terminated": BOOL,
         "truncated": BOOL,
     },
-    required=["step", "t", "stage", "object_id"],
+    required=["step", "t", "stage"],
     title="curate.StepInfo",
 )
+"""``object_id`` and ``dataset`` are left out when they equal the metadata record's (the
+reader fills them in)."""
+INFO_FROM_METADATA = ("object_id", "dataset")
+"""``/info`` fields left out of the message when they equal the metadata record's value (the
+same every step); :func:`curate.episodes.reader.read_episode` fills them in."""
 MOTION = obj(
     {
         **STAMP,
@@ -92,10 +113,12 @@ MOTION = obj(
         "gripper_quaternion": arr(NUM, 4),
         "pin_extensions_m": arr(NUM),
     },
+    required=["step", "t", "pin_extensions_m"],
     title="curate.Motion",
 )
-"""Poses between control steps (``--log-hz``): what the lift and hold look like. ``step`` is
-the control step in progress."""
+"""The state between control steps (``--log-hz``): what the lift and hold look like. ``step``
+is the control step in progress. The poses are on ``/tf`` at the same log time (the reader
+fills them in); logs written before that carry them here too."""
 RESULT = obj(
     {
         "episode": INT,
@@ -114,8 +137,10 @@ RESULT = obj(
     title="curate.EpisodeResult",
 )
 
-# topic -> (schema name, schema). Observation parts get one topic each: /observation/<part>.
+# topic -> (schema name, schema). The short observation parts share /observation/vectors; every
+# other part gets a topic of its own, /observation/<part>.
 CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
+    "/observation/vectors": ("curate.ObservationVectors", OBS_VECTORS),
     "/action": ("curate.Action", ACTION),
     "/reward": ("curate.Reward", REWARD),
     "/pins": ("curate.PinState", PINS),
@@ -129,6 +154,8 @@ CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
 """The curate channels. ``/tf`` and ``/scene`` are Foxglove-typed: their protobuf schemas come
 from the Foxglove SDK (``curate.episodes.foxglove_msgs``), not from here."""
 OBSERVATION_PREFIX = "/observation/"
+OBSERVATION_VECTORS = "/observation/vectors"
+"""The channel of the short observation parts; every other part has ``/observation/<part>``."""
 OBSERVATION_SCHEMA = ("curate.ObservationPart", OBS_PART)
 
 METADATA_NAME = "curate.episode"

@@ -11,11 +11,14 @@ of every control step, so a process killed mid-episode loses at most the step in
 (the object's display mesh) gets a chunk of its own, so it never holds back the steps after it.
 Chunks also close at ``chunk_size`` (64 KiB), a bound for long steps such as the lift.
 
-Size: the object mesh is written once, as a display mesh of at most ``DISPLAY_FACES`` triangles
-(the full visual stays in the store and the manifest); observation parts and actions, float32
-in the env, are written as float32 (lossless), and an observation part is written only when it
-differs from its last written value (the object feature, for one, once per episode). Poses stay
-float64, so a replay compares them exactly.
+Size (docs/episodes.md, "Size"): the object mesh is written once, as a display mesh of at most
+``DISPLAY_FACES`` triangles (the full visual stays in the store and the manifest); observation
+parts and actions, float32 in the env, are written as float32 (lossless). An observation part
+is written only when it differs from its last written value (the object feature, for one, once
+per episode), a 2-D part (``pins``) only its columns that changed, and the short parts share
+one ``/observation/vectors`` message. Each value is written once: poses only on ``/tf``
+(float64, so a replay compares them exactly), the action only as its 34 values, the object id
+only in the metadata; :func:`curate.episodes.reader.read_episode` gives every field back.
 
 Log times are sim times (nanoseconds since reset), never wall-clock, so the same episode gives
 the same bytes.
@@ -37,9 +40,14 @@ from curate.episodes import schemas
 CHUNK_SIZE = 64 * 1024
 LARGE_MESSAGE = 16 * 1024
 """Messages of this many bytes or more get a chunk of their own."""
-ZSTD_LEVEL = 6
-"""Chunk compression level (zstd). Measured on an 11-step episode: level 3 gives 92.4 KB in
-46 ms of writing, 6 gives 89.3 KB in 45 ms, 9 88.3 KB in 75 ms, 19 83.1 KB in 556 ms."""
+ZSTD_LEVEL = 18
+"""Chunk compression level (zstd). Measured on 11-step random episodes of 19 real objects
+(``bench/episode_size.py``; largest file, and writer time per episode on the loaded 2-core dev
+machine): level 6 85.9 KB in 17 ms, 9 84.7 KB in 18 ms, 16 81.0 KB in 32 ms, 17 80.3 KB in
+35 ms, 18 79.2 KB in 41 ms, 19 79.0 KB in 83 ms. The SDK streams each chunk into zstd without
+its size, so zstd takes its parameters for large inputs: up to 15 they gain little on a 4-40 KB
+chunk; 16-18 switch to the optimal parsers. An episode takes about 450 ms (random) to 1.1 s
+(passive) without logging."""
 PIN_TIP_RADIUS_M = fx.PIN_TIP_RADIUS_M
 DISPLAY_FACES = fx.DISPLAY_FACES
 _OPTS = orjson.OPT_SERIALIZE_NUMPY
@@ -63,6 +71,18 @@ def _flat(a: np.ndarray) -> np.ndarray | list[float]:
     if a.dtype == np.float32:
         return np.ascontiguousarray(a.reshape(-1))
     return a.astype(np.float64).reshape(-1).tolist()
+
+
+def _changed_columns(last: np.ndarray | None, a: np.ndarray) -> list[int] | None:
+    """Indices of the columns of a 2-D part ``a`` (rows, cols), contiguous, that differ from
+    ``last`` bit for bit, or None when the whole part is to be written (no earlier value,
+    another shape or dtype, not 2-D, or every column changed)."""
+    if last is None or a.ndim != 2 or last.shape != a.shape or last.dtype != a.dtype:
+        return None
+    rows, n = a.shape
+    same = np.all(last.view(np.uint8).reshape(rows, n, -1) == a.view(np.uint8).reshape(rows, n, -1), axis=(0, 2))
+    cols = np.flatnonzero(~same).tolist()
+    return None if len(cols) == a.shape[1] else cols
 
 
 def _pose(p: Mapping[str, Any]) -> tuple[list[float], list[float]]:
@@ -107,13 +127,15 @@ class EpisodeWriter:
                                 compression_threads=0, profile="")
         self._mcap = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._ctx, writer_options=opts)
         self._channels: dict[str, Any] = {}
-        self._last_part: dict[str, bytes] = {}
+        self._last_part: dict[str, np.ndarray] = {}
         self._scene = scene
         self._display_faces = int(display_faces)
         self._return = 0.0
+        self._motion: tuple[Any, ...] | None = None
         self._closed = False
         self.step_ends: list[tuple[int, int]] = []
         meta = {str(k): v if isinstance(v, str) else orjson.dumps(v, option=_OPTS).decode() for k, v in metadata.items()}
+        self._constant = {k: meta[k] for k in schemas.INFO_FROM_METADATA if k in meta}
         self._mcap.write_metadata(schemas.METADATA_NAME, meta)
 
     # -- channels ----------------------------------------------------------------------
@@ -126,8 +148,7 @@ class EpisodeWriter:
         if topic in fx.FOXGLOVE_TYPES:
             ch = fx.typed_channel(topic, self._ctx)
         else:
-            name, schema = (schemas.OBSERVATION_SCHEMA if topic.startswith(schemas.OBSERVATION_PREFIX)
-                            else schemas.CHANNELS[topic])
+            name, schema = schemas.CHANNELS.get(topic) or schemas.OBSERVATION_SCHEMA
             ch = foxglove.Channel(topic, schema=foxglove.Schema(name=name, encoding="jsonschema", data=orjson.dumps(schema)),
                                   message_encoding="json", context=self._ctx)
         self._channels[topic] = ch
@@ -182,15 +203,37 @@ class EpisodeWriter:
         self.flush()
 
     def _observation(self, t: float, stamp: dict[str, Any], obs_parts: Mapping[str, Any]) -> None:
+        vectors: dict[str, Any] = {}
+        whole: list[tuple[str, np.ndarray, np.ndarray | None]] = []
         for name, part in obs_parts.items():
             a = np.asarray(part)
-            if a.dtype != np.float32:
-                a = a.astype(np.float64)
-            key = str(a.shape).encode() + a.tobytes()
-            if self._last_part.get(name) == key:
+            # Contiguous, so that the byte views below compare values bit for bit.
+            a = np.ascontiguousarray(a if a.dtype == np.float32 else a.astype(np.float64))
+            last = self._last_part.get(name)
+            if last is not None and last.shape == a.shape and last.dtype == a.dtype and np.array_equal(
+                    last.view(np.uint8), a.view(np.uint8)):
                 continue  # unchanged since it was last written: readers carry it forward
-            self._last_part[name] = key
-            self.write(f"{schemas.OBSERVATION_PREFIX}{name}", t, {**stamp, "part": name, "shape": list(a.shape), "data": _flat(a)})
+            self._last_part[name] = a.copy()
+            if a.ndim == 1 and a.size <= schemas.VECTOR_PART_MAX:
+                vectors[name] = _flat(a)
+            else:
+                whole.append((name, a, last))
+        if vectors:
+            # The short parts share one message: a message of its own costs each about 60 bytes
+            # of index and record header, more than its 3-11 values.
+            self.write(schemas.OBSERVATION_VECTORS, t, {**stamp, "parts": vectors})
+        for name, a, last in whole:
+            msg = {**stamp, "part": name, "shape": list(a.shape)}
+            cols = _changed_columns(last, a)
+            if cols is not None:
+                # Only the columns that changed (of ``pins``, the sign and one-hot columns never
+                # do), column by column: a column's values are alike (the tips of one grid row
+                # share a height), which compresses about 12 % smaller than row by row.
+                msg["columns"] = cols
+                msg["data"] = _flat(np.ascontiguousarray(a[:, cols].T))
+            else:
+                msg["data"] = _flat(a)
+            self.write(f"{schemas.OBSERVATION_PREFIX}{name}", t, msg)
 
     def record(
         self,
@@ -220,11 +263,17 @@ class EpisodeWriter:
             pin_tips: (n_pins, 3) pin tip centres in the world frame, for the Foxglove scene.
         """
         stamp = {"step": int(step), "t": float(t)}
+        op, oq = _pose(snapshot["object_pose"])
+        gp, gq = _pose(snapshot["gripper_pose"])
+        extensions = _f32(snapshot.get("pin_extensions", []))
+        self._write_motion(same_as=(float(t), op, oq, gp, gq, extensions.tobytes()))
         self._observation(t, stamp, obs_parts)
         if action is not None:
             a = np.asarray(action)
             a = a.reshape(-1) if a.dtype == np.float32 else a.astype(np.float64).reshape(-1)
-            self.write("/action", t, {**stamp, "action": _flat(a), "pin_targets_m": _flat(a[:-2]), "chi1": float(a[-2]), "chi2": float(a[-1])})
+            # Only the 34 values: pin_targets_m (action[:-2]), chi1 and chi2 (the last two) are
+            # views of them, which the reader gives back.
+            self.write("/action", t, {**stamp, "action": _flat(a)})
         if reward is not None:
             self._return += float(reward)
             self.write("/reward", t, {
@@ -234,21 +283,26 @@ class EpisodeWriter:
                 "r_effici": float(info.get("r_effici", 0.0)),
                 "return": self._return,
             })
-        self.write("/pins", t, {**stamp, "extensions_m": _f32(snapshot.get("pin_extensions", [])), "targets_m": _f32(snapshot.get("pin_targets", []))})
+        self.write("/pins", t, {**stamp, "extensions_m": extensions, "targets_m": _f32(snapshot.get("pin_targets", []))})
         self.write("/contacts", t, {**stamp, "contacts": [_contact(c) for c in snapshot.get("contacts", [])]})
-        op, oq = _pose(snapshot["object_pose"])
-        gp, gq = _pose(snapshot["gripper_pose"])
-        self.write("/object/pose", t, {**stamp, "position": op, "quaternion": oq})
-        self.write("/gripper/pose", t, {**stamp, "position": gp, "quaternion": gq})
-        self.write("/info", t, _info(stamp, info, snapshot, terminated, truncated))
+        self.write("/info", t, _info(stamp, info, snapshot, terminated, truncated, self._constant))
+        # The step's poses, once: right after /info, at its log time. The reader gives them
+        # as /object/pose and /gripper/pose messages too (logs before wrote those as JSON).
         self._tf(t, op, oq, gp, gq)
         if self._scene and pin_tips is not None:
             self._pins(t, np.asarray(pin_tips, dtype=np.float64).reshape(-1, 3), gp, gq)
         self.end_step(step)
 
     def motion(self, step: int, t: float, snapshot: Mapping[str, Any]) -> None:
-        """Poses between control steps: ``/motion`` and ``/tf``, so Foxglove plays the lift.
-        They belong to the step in progress, and its chunk.
+        """The state between control steps, so Foxglove plays the lift: the pin extensions on
+        ``/motion``, the object and gripper poses on ``/tf`` at the same log time, written
+        right after it. The poses are written once, on ``/tf`` (as JSON text too they were a
+        third of ``/motion``); :func:`curate.episodes.reader.read_episode` puts them back into
+        the ``/motion`` messages. Both belong to the step in progress, and its chunk.
+
+        A tick is held back until the next one or the next :meth:`record`: one at the time of
+        the control step that follows, with the same poses and extensions (at 20 Hz the last
+        tick of every 0.25 s step), is left out, since the step's own messages hold that state.
 
         Args:
             step: the control step in progress.
@@ -256,13 +310,21 @@ class EpisodeWriter:
             snapshot: a dict with ``object_pose``, ``gripper_pose`` and ``pin_extensions`` as
                 ``env.snapshot()`` gives them.
         """
+        self._write_motion()
         op, oq = _pose(snapshot["object_pose"])
         gp, gq = _pose(snapshot["gripper_pose"])
-        self.write("/motion", t, {
-            "step": int(step), "t": float(t), "object_position": op, "object_quaternion": oq,
-            "gripper_position": gp, "gripper_quaternion": gq,
-            "pin_extensions_m": _f32(snapshot.get("pin_extensions", [])),
-        })
+        self._motion = (int(step), float(t), op, oq, gp, gq, _f32(snapshot.get("pin_extensions", [])))
+
+    def _write_motion(self, same_as: tuple[Any, ...] | None = None) -> None:
+        """Write the held-back ``/motion`` tick, unless it is ``same_as`` (t, object pose,
+        gripper pose, extension bytes) of the control step about to be recorded."""
+        m, self._motion = self._motion, None
+        if m is None:
+            return
+        step, t, op, oq, gp, gq, ext = m
+        if same_as is not None and same_as == (t, op, oq, gp, gq, ext.tobytes()):
+            return
+        self.write("/motion", t, {"step": step, "t": t, "pin_extensions_m": ext})
         self._tf(t, op, oq, gp, gq)
 
     def _tf(self, t: float, op: list[float], oq: list[float], gp: list[float], gq: list[float]) -> None:
@@ -276,12 +338,14 @@ class EpisodeWriter:
 
     def result(self, result: Mapping[str, Any], t: float) -> None:
         """The episode's result record (``curate.metrics.episode_result``), flushed at once."""
+        self._write_motion()
         self.write("/episode/result", t, dict(result))
         self.flush()
 
     def close(self) -> None:
         if self._closed:
             return
+        self._write_motion()
         self._closed = True
         self._mcap.close()
         for ch in self._channels.values():
@@ -298,7 +362,8 @@ _INFO_KEYS = ("stage", "object_id", "dataset", "mode", "lifted", "success", "Q1"
               "penetration_m", "pin_movement_m", "r_grasp", "r_effici")
 
 
-def _info(stamp: dict[str, Any], info: Mapping[str, Any], snapshot: Mapping[str, Any], terminated: bool, truncated: bool) -> dict[str, Any]:
+def _info(stamp: dict[str, Any], info: Mapping[str, Any], snapshot: Mapping[str, Any], terminated: bool, truncated: bool,
+          constant: Mapping[str, str]) -> dict[str, Any]:
     msg = {**stamp, "terminated": bool(terminated), "truncated": bool(truncated)}
     for k in _INFO_KEYS:
         if k in info:
@@ -306,6 +371,9 @@ def _info(stamp: dict[str, Any], info: Mapping[str, Any], snapshot: Mapping[str,
             msg[k] = v if isinstance(v, (str, bool)) or v is None else float(v)
     msg.setdefault("stage", str(snapshot.get("stage", "")))
     msg.setdefault("object_id", "")
+    for k, v in constant.items():
+        if msg.get(k) == v:
+            del msg[k]
     return msg
 
 

@@ -597,8 +597,8 @@ def thin_hulls(hulls: list[trimesh.Trimesh], max_vertices: int) -> tuple[list[tr
 
 
 # A decimated vertex or face centre may lie this share of the largest extent off the full mesh
-# (0.28 mm on a 5.5 cm object, a fifth of the 1.5 mm error budget).
-_DECIMATE_TOLERANCE = 0.005
+# (0.55 mm on a 5.5 cm object, a third of the 1.5 mm error budget).
+_DECIMATE_TOLERANCE = 0.01
 
 
 def decimate_solid(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh | None:
@@ -628,9 +628,9 @@ def decimate_solid(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh | N
     while target < len(mesh.faces):
         om = full.simplify_quadric_decimation(target)
         # Not processed: merging vertices that decimation left at one position would join
-        # surfaces it kept apart (non-manifold edges where a thin wall folded).
+        # surfaces it kept apart (non-manifold edges where a thin wall folded). Zero-area faces
+        # stay too: dropping one opens the surface (the KIT glass bowl at every budget).
         out = trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=False)
-        out.update_faces(out.nondegenerate_faces())
         out.remove_unreferenced_vertices()
         if (len(out.faces) >= 4 and out.is_watertight and out.is_winding_consistent and out.volume > 0
                 and abs(out.volume / float(mesh.volume) - 1.0) <= 0.2
