@@ -1,19 +1,21 @@
 """Where the bytes of an episode log go (issue #10, point 8).
 
     .venv/bin/python bench/episode_size.py run --manifest manifests/paper_shared.manifest.json \\
-        --out /tmp/sizes [--policies passive random] [--objects ID ...]
-    .venv/bin/python bench/episode_size.py breakdown LOG... [--json OUT]
+        --out /tmp/sizes [--policies passive random] [--objects ID ...] [--seed S] [--level L]
+    .venv/bin/python bench/episode_size.py breakdown LOG... [--json OUT] [--level L]
 
 ``run`` writes one episode per object and policy (default env, ``--log-hz 20``, as
-``curate eval`` does) into ``OUT/<policy>/`` and prints each file's size. Without
-``--objects`` it takes every YCB and KIT object of the manifest (docs/episodes.md, "Size").
+``curate eval`` does; the i-th object with env seed S + i) into ``OUT/<policy>/`` and prints
+each file's size and the time spent in the writer. Without ``--objects`` it takes every YCB and
+KIT object of the manifest (docs/episodes.md, "Size").
 
 ``breakdown`` reads the files record by record and prints, per file and summed over files:
 
 - the data section: chunks (compressed bytes), message indexes, metadata, header/footer;
 - the summary section: schemas (each by name), channels, statistics, chunk indexes, the rest;
 - per channel: its message-index bytes, and its compressed cost, measured as the size of each
-  chunk recompressed (same zstd level) with and without that channel's messages (the marginal
+  chunk recompressed (at ``--level``, default the writer's, streamed as the SDK does) with and
+  without that channel's messages (the marginal
   cost: what dropping the channel would save; marginal costs do not add up to the chunk, the
   remainder is what channels share).
 """
@@ -262,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     b = sub.add_parser("breakdown")
     b.add_argument("logs", nargs="+")
     b.add_argument("--json", type=Path)
-    b.add_argument("--level", type=int, default=6, help="zstd level of the recompression")
+    b.add_argument("--level", type=int, help="zstd level of the recompression (default: the writer's)")
     a = ap.parse_args(argv)
     if a.cmd == "run":
         sizes = run(a.manifest, a.out, a.policies, a.objects, a.seed, a.level)
@@ -272,8 +274,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{policy}: {v[0]}-{v[-1]} B, median {v[len(v) // 2]}, max {max(v)} (goal 80000)")
         return 0
     from curate.episodes.reader import expand_logs
+    from curate.episodes.writer import ZSTD_LEVEL
 
-    rows = [breakdown(p, a.level) for p in expand_logs(a.logs)]
+    rows = [breakdown(p, ZSTD_LEVEL if a.level is None else a.level) for p in expand_logs(a.logs)]
     print_breakdown(rows)
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1))
