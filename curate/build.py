@@ -89,7 +89,7 @@ def collect_records(recipe: Recipe) -> tuple[list[SourceRecord], list[dict[str, 
             if m:
                 warnings.append(f"source #{i + 1} ({sc.kind}) skipped: ${m.group(1)} is not set")
                 continue
-        ing = registry.make(sc.kind, path, sc.options)
+        ing = registry.make(sc.kind, path, _recipe_relative(sc.options, recipe.base_dir))
         recs = ing.records(sc.include, sc.exclude, sc.limit)
         records.extend(recs)
         for sk in ing.skipped:
@@ -101,6 +101,16 @@ def collect_records(recipe: Recipe) -> tuple[list[SourceRecord], list[dict[str, 
     if recipe.limit > 0 and len(records) > recipe.limit:
         records = records[: recipe.limit]
     return records, rejected, warnings
+
+
+def _recipe_relative(options: dict[str, Any], base: Path | None) -> dict[str, Any]:
+    """``options`` with a relative ``extract_dir`` taken from the recipe's folder, as the
+    source ``path`` is: a build started from another folder extracts to the same place."""
+    cache = options.get("extract_dir")
+    if not cache or base is None:
+        return options
+    q = Path(os.path.expandvars(os.path.expanduser(str(cache))))
+    return options if q.is_absolute() else {**options, "extract_dir": str(base / q)}
 
 
 def _entry_from_result(rec: SourceRecord, hashes: list[dict[str, str]], result: dict[str, Any],

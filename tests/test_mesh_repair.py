@@ -266,3 +266,19 @@ def test_real_meshes_needing_the_fallback_are_repaired(datasets_root: Path):
         mesh, _ = load_mesh(datasets_root / rel, unit_scale=1.0)
         out, flags, _ = repair_mesh(mesh, RepairConfig())
         assert out.is_watertight and out.volume > 0, (rel, flags)
+
+
+def test_inside_test_is_deterministic_and_matches_geometry():
+    """Nested bodies are found by a parity test with fixed ray directions (trimesh's retry
+    draws an unseeded direction): points inside and outside a box and a torus, and a point on
+    a box edge's plane, where the first direction's two rays can disagree."""
+    from curate.mesh.repair import _contains
+
+    box = trimesh.creation.box([2.0, 2.0, 2.0])
+    pts = np.array([[0, 0, 0], [0.9, 0.9, 0.9], [1.5, 0, 0], [0, 0, 3.0], [0.999, 0.0, 0.0]])
+    assert _contains(box, pts).tolist() == [True, True, False, False, True]
+    torus = trimesh.creation.torus(1.0, 0.3)
+    tpts = np.array([[1.0, 0, 0], [0, 0, 0], [0, 1.2, 0.1], [0, 2.0, 0]])
+    assert _contains(torus, tpts).tolist() == [True, False, True, False]
+    runs = {tuple(_contains(torus, tpts)) for _ in range(3)}
+    assert len(runs) == 1

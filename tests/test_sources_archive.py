@@ -288,3 +288,26 @@ def test_7z_symlinks(tmp_path):
 def test_7z_absolute_refused(tmp_path):
     arc = _patched_7z(tmp_path / "abs.7z", "xtmp/evil.txt", "/tmp/evil.txt")
     _assert_refused(arc, tmp_path, "absolute")
+
+
+def test_relative_extract_dir_is_taken_from_the_recipe_folder(tmp_path, datasets_root, monkeypatch):
+    """A recipe's relative ``extract_dir`` lands beside the recipe, like its ``path``, whatever
+    folder the build is started from."""
+    from curate.build import collect_records
+    from curate.config import load_recipe
+
+    src = datasets_root / "ycb" / "011_banana" / "google_16k"
+    dl = tmp_path / "proj" / "downloads"
+    dl.mkdir(parents=True)
+    with tarfile.open(dl / "011_banana_google_16k.tgz", "w:gz") as tf:
+        for f in ("textured.obj", "textured.mtl"):
+            tf.add(src / f, arcname=f"011_banana/google_16k/{f}")
+    recipe = tmp_path / "proj" / "r.toml"
+    recipe.write_text('name = "r"\n[[sources]]\nkind = "ycb"\npath = "downloads"\nextract_dir = "cache/extract"\n')
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    records, _, _ = collect_records(load_recipe(recipe))
+    assert [r.id for r in records] == ["ycb/011_banana"]
+    assert records[0].path.is_relative_to(tmp_path / "proj" / "cache" / "extract")
+    assert not any(elsewhere.iterdir())

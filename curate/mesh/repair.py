@@ -258,8 +258,45 @@ def _nesting_depth(
         outer = trimesh.Trimesh(vertices=vertices, faces=body_faces[j], process=False)
         # Rays grazing sliver triangles divide by zero inside trimesh; those hits are dropped.
         with np.errstate(divide="ignore", invalid="ignore"):
-            depth[inside] += outer.contains(probe[inside]).astype(np.int64)
+            depth[inside] += _contains(outer, probe[inside]).astype(np.int64)
     return depth
+
+
+# Ray directions for the inside test, tried in order for the points an earlier one left
+# undecided: fixed, so the same mesh always nests the same way.
+_RAY_DIRECTIONS = (
+    (0.4395064455, 0.617598629942, 0.652231566745),
+    (-0.7071067812, 0.3015113446, 0.6396021491),
+    (0.2672612419, -0.8017837257, 0.5345224838),
+)
+
+
+def _contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Which of ``points (k, 3)`` lie inside the closed ``mesh``, as ``(k,)`` bool.
+
+    trimesh's ``contains`` casts a ray both ways and retries the points whose two rays disagree
+    in a direction drawn from an unseeded generator, so a mesh with such a point could nest,
+    and repair, differently from run to run (suspected on random_urdfs/507; six runs here gave
+    the same bytes). This is the same parity test with fixed directions; a point still
+    undecided after the last one counts as outside.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    result = np.zeros(len(pts), dtype=bool)
+    todo = np.arange(len(pts))
+    for d in _RAY_DIRECTIONS:
+        if len(todo) == 0:
+            break
+        direction = np.tile(np.asarray(d), (len(todo), 1))
+        _, index_ray, _ = mesh.ray.intersects_location(
+            np.vstack([pts[todo], pts[todo]]), np.vstack([direction, -direction]), multiple_hits=True
+        )
+        hits = np.bincount(index_ray, minlength=2 * len(todo)).reshape(2, -1)
+        odd = hits % 2 == 1
+        agree = odd[0] == odd[1]
+        free = (hits == 0).any(axis=0)  # a ray that meets nothing: outside
+        result[todo[agree]] = odd[0][agree]
+        todo = todo[~agree & ~free]
+    return result
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
