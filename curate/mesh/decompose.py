@@ -77,6 +77,8 @@ class _Candidate:
     hulls: list[trimesh.Trimesh]
     quality: dict[str, float]
     flags: list[str] = field(default_factory=list)
+    raw: list[trimesh.Trimesh] | None = None
+    """CoACD's hulls before they were merged to ``max_hulls`` (None when not merged)."""
 
 
 def decompose(
@@ -170,6 +172,8 @@ def decompose(
             chosen = cand
             break
 
+    if chosen is None and cfg.max_hulls_over_limit > cfg.max_hulls:
+        chosen = job.over_cap(candidates)
     if chosen is None:
         hull_quality = measure_error(mesh, [hull], cfg.error_samples, seed)
         candidates.append(_Candidate("hull", [hull], hull_quality, ["hull_fallback", *thin_flags]))
@@ -466,12 +470,12 @@ def merge_hulls(
     Each step merges the pair whose joint hull costs least: with ``mesh``, the farthest its new
     surface (the part of the joint hull outside both parts) sticks out of the mesh, which is
     the error ``measure_error`` charges; without it, the volume it adds. Merging by the error
-    keeps the hulls where the shape needs them (a bowl's 55 CoACD hulls merged to 32: 1.39 mm
+    keeps the hulls where the shape needs them (a bowl's 55 CoACD hulls merged to 32: 1.41 mm
     against 1.77 mm by volume; docs/collision.md). Only neighbours are paired (boxes less than
     ``_MERGE_REACH`` of the object's size apart; every pair when no neighbours are left):
     CoACD's parts share their cut planes, so neighbours touch, and a 57-hull Rubik's cube
-    merged 4x faster than with every pair in reach of every other. Merged hulls
-    are thinned to ``max_vertices`` (0 = no limit). Deterministic: ties go to the lowest pair.
+    merged 4x faster than with every pair in reach of every other. Merged hulls are thinned
+    to ``max_vertices`` (0 = no limit). Deterministic: ties go to the lowest pair.
 
     Args:
         hulls: convex hulls (closed ``trimesh.Trimesh``), metres.
@@ -479,10 +483,25 @@ def merge_hulls(
         max_vertices: vertex cap of a merged hull (``thin_hull``), 0 = none.
         mesh: the solid the hulls approximate, for the error-driven cost.
     """
+    return merge_hulls_at(hulls, [max_hulls], max_vertices, mesh)[max(int(max_hulls), 1)]
+
+
+def merge_hulls_at(
+    hulls: list[trimesh.Trimesh],
+    counts: list[int],
+    max_vertices: int = 0,
+    mesh: trimesh.Trimesh | None = None,
+) -> dict[int, list[trimesh.Trimesh]]:
+    """One greedy merge (:func:`merge_hulls`) down to the smallest of ``counts``, with the
+    hulls it had on the way at each count: ``{count: hulls}``. A count at or above the input's
+    hull count gives the input."""
     from scipy.spatial import ConvexHull
 
-    if len(hulls) <= max(int(max_hulls), 1):
-        return hulls
+    wanted = sorted({max(int(c), 1) for c in counts}, reverse=True)
+    out: dict[int, list[trimesh.Trimesh]] = {c: hulls for c in wanted if c >= len(hulls)}
+    wanted = [c for c in wanted if c < len(hulls)]
+    if not wanted:
+        return out
     points = [np.asarray(h.vertices, dtype=np.float64) for h in hulls]
     volumes = [float(h.volume) for h in hulls]
     planes = [_planes(h) for h in hulls]
@@ -506,15 +525,19 @@ def merge_hulls(
             pts = _new_surface(np.vstack([points[i], points[j]]), planes[i], planes[j])
             new.append(pts)
             owner.append(np.full(len(pts), n))
-        out = np.zeros(len(pairs))
+        cost = np.zeros(len(pairs))
         if new and sum(len(x) for x in new):
             d = distance(np.vstack(new))
-            np.maximum.at(out, np.concatenate(owner), np.clip(d, 0.0, None))
-        return {pair: float(c) for pair, c in zip(pairs, out)}
+            np.maximum.at(cost, np.concatenate(owner), np.clip(d, 0.0, None))
+        return {pair: float(c) for pair, c in zip(pairs, cost)}
+
+    def snapshot(alive: list[int]) -> list[trimesh.Trimesh]:
+        merged = [hulls[a] if a < len(hulls) else thin_hull(_clean_hull(points[a]), max_vertices)[0] for a in alive]
+        return _order(merged)
 
     alive = list(range(len(points)))
     pair_cost = costs([(i, j) for a, i in enumerate(alive) for j in alive[a + 1 :] if near(i, j)])
-    while len(alive) > max(int(max_hulls), 1):
+    while wanted:
         if not pair_cost:
             pair_cost = costs([(i, j) for a, i in enumerate(alive) for j in alive[a + 1 :]])
         (i, j), _ = min(pair_cost.items(), key=lambda kv: (kv[1], kv[0]))
@@ -530,8 +553,9 @@ def merge_hulls(
         pair_cost = {p: c for p, c in pair_cost.items() if i not in p and j not in p}
         pair_cost.update(costs([(a, k) for a in alive if near(a, k)]))
         alive.append(k)
-    out = [hulls[a] if a < len(hulls) else thin_hull(_clean_hull(points[a]), max_vertices)[0] for a in alive]
-    return _order(out)
+        if len(alive) == wanted[0]:
+            out[wanted.pop(0)] = snapshot(alive)
+    return out
 
 
 def _new_surface(joint: np.ndarray, planes_a: tuple[np.ndarray, np.ndarray],
@@ -753,7 +777,39 @@ class _Job:
                                                              self.mesh), record, ["hulls_merged"])
         record["seconds"] = time.perf_counter() - t0
         self.attempts.append(record)
+        merged.raw = cand.hulls
         return merged
+
+    def over_cap(self, candidates: list[_Candidate]) -> _Candidate | None:
+        """The fewest hulls, past ``max_hulls`` and up to ``max_hulls_over_limit``, at which a
+        merged candidate is within the error limit, or None.
+
+        Counts go up in steps of 8; each candidate's merge is run once, keeping the hulls at
+        every step. The object costs more to simulate, so this is the last resort: after the
+        refinement, only when nothing at ``max_hulls`` is within the limit.
+        """
+        cap, hard = int(self.cfg.max_hulls), int(self.cfg.max_hulls_over_limit)
+        counts = list(range(cap + 8, hard + 1, 8))
+        best: _Candidate | None = None
+        for cand in candidates:
+            if cand.raw is None or not counts or len(cand.raw) <= cap:
+                continue
+            t0 = time.perf_counter()
+            steps = merge_hulls_at(cand.raw, counts, self.cfg.max_hull_vertices, self.mesh)
+            # Counts past CoACD's own hull count all give its hulls: measure those once.
+            steps = {len(h): h for h in steps.values()}
+            for n in sorted(steps):
+                if best is not None and n >= len(best.hulls):
+                    break
+                record: dict[str, Any] = {"label": f"{cand.label}-{n}", "params": {"max_hulls": n},
+                                          "outcome": "ok", "merged_from": len(cand.raw)}
+                got = self._measured(record["label"], steps[n], record, ["hulls_merged", "hulls_over_cap"])
+                record["seconds"] = time.perf_counter() - t0
+                self.attempts.append(record)
+                if _within(got.quality, self.limit_mm):
+                    best = got
+                    break
+        return best
 
     def _hulls(
         self, parts: list[tuple[np.ndarray, np.ndarray]]
