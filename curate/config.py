@@ -129,10 +129,10 @@ class DecomposeConfig:
     """Hulls an object normally has at most; CoACD's parts past it are merged, the pairs that
     add the least error first."""
     max_hulls_over_limit: int = 64
-    """When no result merged to ``max_hulls`` is within ``max_error_mm``, the merge may stop
-    earlier, at the fewest hulls (a multiple of 8 above ``max_hulls``, up to this many) that
-    are within it (flag ``hulls_over_cap``): a hollow Lego brick needs about 56. 0 or
-    ``max_hulls`` = never more than ``max_hulls``."""
+    """When a result merged to ``max_hulls`` is over ``max_error_mm``, the merge may stop
+    earlier, at the fewest hulls (``max_hulls`` + 8, + 16, ..., up to this many) that are within
+    it (flag ``hulls_over_cap``), before any refinement is run: a hollow Lego brick needs 56.
+    0 or ``max_hulls`` = never more than ``max_hulls``."""
     timeout_s: float = 180.0
     """CPU-time limit of one CoACD attempt, in CPU seconds of its child process (killed past
     it); all attempts of one object together get twice this. CPU time, not wall-clock time,

@@ -218,18 +218,21 @@ def test_over_the_limit_refines_instead_of_retrying():
 def test_hulls_past_the_cap_only_when_the_cap_cannot_meet_the_limit():
     """random_000 is 5 hulls at about 0.2 mm; merged to 2 it is over a 0.3 mm limit. With
     ``max_hulls_over_limit`` the merge stops at the fewest hulls within the limit (here CoACD's
-    own 5, the first step past the cap), flagged; without it the 2 are kept, flagged as high."""
+    own 5, the first step past the cap), flagged, before any refinement runs; without it the
+    refinement runs and the best 2 are kept, flagged as high."""
     mesh = _pybullet_solid("random_urdfs/000/000.obj")
     cfg = DecomposeConfig(max_hulls=2, max_hulls_over_limit=10, max_error_mm=0.3)
     hulls, stats = dec.decompose(mesh, cfg, seed=3, source_rotation=np.eye(3))
     labels = [a["label"] for a in stats["attempts"]]
-    assert labels[:2] == ["off", "off-merged"] and "off-fine" in labels
+    assert labels == ["off", "off-merged", f"off-merged-{len(hulls)}"]
+    assert stats["chosen"] == f"off-merged-{len(hulls)}"
     assert "hulls_over_cap" in stats["flags"] and 2 < len(hulls) <= 10
     assert max(stats["p95_error_mm"], stats["miss_max_mm"]) <= 0.3
     capped, cstats = dec.decompose(mesh, dataclasses.replace(cfg, max_hulls_over_limit=0), seed=3,
                                    source_rotation=np.eye(3))
     assert len(capped) <= 2 and "coacd_high_error" in cstats["flags"]
     assert "hulls_over_cap" not in cstats["flags"]
+    assert "off-fine" in [a["label"] for a in cstats["attempts"]]
 
 
 def test_error_limit_comes_from_the_config():

@@ -79,6 +79,8 @@ class _Candidate:
     flags: list[str] = field(default_factory=list)
     raw: list[trimesh.Trimesh] | None = None
     """CoACD's hulls before they were merged to ``max_hulls`` (None when not merged)."""
+    steps: dict[int, list[trimesh.Trimesh]] | None = None
+    """The merge's hulls at the counts past ``max_hulls`` it went through (hull count -> hulls)."""
 
 
 def decompose(
@@ -171,9 +173,11 @@ def decompose(
         if _within(cand.quality, limit_mm):
             chosen = cand
             break
+        if cand.steps:
+            chosen = job.over_cap(cand)
+            if chosen is not None:
+                break
 
-    if chosen is None and cfg.max_hulls_over_limit > cfg.max_hulls:
-        chosen = job.over_cap(candidates)
     if chosen is None:
         hull_quality = measure_error(mesh, [hull], cfg.error_samples, seed)
         candidates.append(_Candidate("hull", [hull], hull_quality, ["hull_fallback", *thin_flags]))
@@ -760,9 +764,15 @@ class _Job:
         thinned = any(h.metadata.get("thinned") for h in hulls)
         return _Candidate(label, hulls, quality, [*(flags or []), *(["hulls_thinned"] if thinned else [])])
 
+    def _over_counts(self) -> list[int]:
+        """The hull counts past ``max_hulls`` a result may keep when it must (steps of 8)."""
+        cap, hard = int(self.cfg.max_hulls), int(self.cfg.max_hulls_over_limit)
+        return list(range(cap + 8, hard + 1, 8))
+
     def cap(self, cand: _Candidate) -> _Candidate:
         """Bring a result over ``max_hulls`` down to the cap by merging its hulls, the pairs
-        that add the least error first (:func:`merge_hulls`).
+        that add the least error first (:func:`merge_hulls_at`); the hulls the merge had at
+        the counts past the cap are kept for :meth:`over_cap`.
 
         Merging keeps the hulls where the shape needs them and costs no CoACD run. CoACD's own
         cap (``max_convex_hull``) was the first choice before pipeline 3; on the two meshes
@@ -773,43 +783,35 @@ class _Job:
         t0 = time.perf_counter()
         record: dict[str, Any] = {"label": f"{cand.label}-merged", "params": {"max_hulls": max_hulls},
                                   "outcome": "ok", "merged_from": len(cand.hulls)}
-        merged = self._measured(record["label"], merge_hulls(cand.hulls, max_hulls, self.cfg.max_hull_vertices,
-                                                             self.mesh), record, ["hulls_merged"])
+        steps = merge_hulls_at(cand.hulls, [max_hulls, *self._over_counts()], self.cfg.max_hull_vertices,
+                               self.mesh)
+        merged = self._measured(record["label"], steps.pop(max_hulls), record, ["hulls_merged"])
         record["seconds"] = time.perf_counter() - t0
         self.attempts.append(record)
+        # Counts past CoACD's own hull count all give its hulls: keep those once.
         merged.raw = cand.hulls
+        merged.steps = {len(h): h for h in steps.values()}
         return merged
 
-    def over_cap(self, candidates: list[_Candidate]) -> _Candidate | None:
-        """The fewest hulls, past ``max_hulls`` and up to ``max_hulls_over_limit``, at which a
-        merged candidate is within the error limit, or None.
+    def over_cap(self, cand: _Candidate) -> _Candidate | None:
+        """The fewest hulls past ``max_hulls`` (up to ``max_hulls_over_limit``) at which a
+        merged result is within the error limit, or None.
 
-        Counts go up in steps of 8; each candidate's merge is run once, keeping the hulls at
-        every step. The object costs more to simulate, so this is the last resort: after the
-        refinement, only when nothing at ``max_hulls`` is within the limit.
+        The hulls come from the merge :meth:`cap` already ran, so this costs only their
+        measurement. It is tried before the refinement: a few more hulls on the objects that
+        need them cost less than another CoACD run on every such object (a hollow Lego brick:
+        40 s of CoACD refinement still left it at 2.3 mm with 32 hulls; with 56 it is 1.28 mm).
         """
-        cap, hard = int(self.cfg.max_hulls), int(self.cfg.max_hulls_over_limit)
-        counts = list(range(cap + 8, hard + 1, 8))
-        best: _Candidate | None = None
-        for cand in candidates:
-            if cand.raw is None or not counts or len(cand.raw) <= cap:
-                continue
-            t0 = time.perf_counter()
-            steps = merge_hulls_at(cand.raw, counts, self.cfg.max_hull_vertices, self.mesh)
-            # Counts past CoACD's own hull count all give its hulls: measure those once.
-            steps = {len(h): h for h in steps.values()}
-            for n in sorted(steps):
-                if best is not None and n >= len(best.hulls):
-                    break
-                record: dict[str, Any] = {"label": f"{cand.label}-{n}", "params": {"max_hulls": n},
-                                          "outcome": "ok", "merged_from": len(cand.raw)}
-                got = self._measured(record["label"], steps[n], record, ["hulls_merged", "hulls_over_cap"])
-                record["seconds"] = time.perf_counter() - t0
-                self.attempts.append(record)
-                if _within(got.quality, self.limit_mm):
-                    best = got
-                    break
-        return best
+        t0 = time.perf_counter()
+        for n in sorted(cand.steps or {}):
+            record: dict[str, Any] = {"label": f"{cand.label}-{n}", "params": {"max_hulls": n},
+                                      "outcome": "ok", "merged_from": len(cand.raw or [])}
+            got = self._measured(record["label"], cand.steps[n], record, ["hulls_merged", "hulls_over_cap"])
+            record["seconds"] = time.perf_counter() - t0
+            self.attempts.append(record)
+            if _within(got.quality, self.limit_mm):
+                return got
+        return None
 
     def _hulls(
         self, parts: list[tuple[np.ndarray, np.ndarray]]
