@@ -138,6 +138,12 @@ class DecomposeConfig:
     it); all attempts of one object together get twice this. CPU time, not wall-clock time,
     so a loaded machine does not cut an attempt short and change a fresh build's bytes. A
     child that stops using CPU (a deadlock) is killed after ten times this in wall-clock time."""
+    plain_timeout_s: float = 60.0
+    """CPU-time limit of the first (plain) CoACD run, in CPU seconds; the retries get
+    ``timeout_s``. The plain run either finishes well inside it or hangs on its exact input:
+    over the 810 objects of a cold ``paper_embedded`` build, the slowest run that finished took
+    27 s, and 15 hung until the 180 s limit (68% of the build's CoACD time) before the float32
+    retry finished in about a second. 0 = ``timeout_s``."""
     preprocess_resolution: int = 30
     """CoACD remesh resolution; 30 is 4-5x faster than the default 50 at 0.9-1.5 mm p95 error."""
     resolution: int = 1000

@@ -147,6 +147,20 @@ def test_every_rung_failing_falls_back_to_the_hull(monkeypatch):
     assert len(hulls) == 1 and hulls[0].is_convex
 
 
+def test_a_hung_plain_run_is_cut_at_its_own_shorter_limit(monkeypatch):
+    """The plain run gets ``plain_timeout_s``, the retry the full ``timeout_s``: a hang on the
+    exact input costs the short limit, then the float32 draw decomposes."""
+    monkeypatch.setenv(FAULT_ENV, "hang@off")
+    cfg = DecomposeConfig(timeout_s=30.0, plain_timeout_s=1.0)
+    t0 = time.perf_counter()
+    hulls, stats = dec.decompose(_l_shape(), cfg, seed=5, source_rotation=np.eye(3))
+    assert time.perf_counter() - t0 < 20.0
+    first, second = stats["attempts"][:2]
+    assert first["label"] == "off" and first["outcome"] == "timeout after 1 s CPU"
+    assert second["label"] == "off-f32" and second["outcome"] == "ok"
+    assert stats["chosen"] == "off-f32" and len(hulls) >= 2
+
+
 def test_time_budget_skips_the_remaining_rungs(monkeypatch):
     monkeypatch.setenv(FAULT_ENV, "hang@*")
     cfg = DecomposeConfig(timeout_s=5.0)

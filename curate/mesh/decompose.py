@@ -731,7 +731,12 @@ class _Job:
             record.update(outcome="skipped: the decomposition CPU-time budget is spent", seconds=0.0)
             self.attempts.append(record)
             return None
-        timeout = min(float(self.cfg.timeout_s), left)
+        limit = float(self.cfg.timeout_s)
+        if rung.role == "plain" and self.cfg.plain_timeout_s > 0:
+            # A plain run that is still going past this has hung on its exact input (it
+            # happens to about 2% of objects); the float32 retry is the cheaper way out.
+            limit = min(limit, float(self.cfg.plain_timeout_s))
+        timeout = min(limit, left)
         parts, outcome, cpu = run_coacd_measured(self.work(rung.rounding), params, timeout, label=label,
                                                  memory_bytes=self.memory_bytes)
         self.cpu_used += cpu
