@@ -71,20 +71,24 @@ def _solid(record, recipe):  # noqa: ANN001, ANN202
 
 
 def _coacd_defaults(mesh, rotation, timeout_s: float):  # noqa: ANN001, ANN202
-    """CoACD with its defaults on the same solid in its source frame; (hulls, CPU s, outcome)."""
+    """CoACD with its defaults on the same solid in its source frame.
+
+    Returns (hulls, CPU s, outcome, flat parts dropped): parts qhull cannot close (flat
+    slivers) are left out of the hulls, as the stage leaves them out of its own, and counted.
+    """
     import trimesh
 
     from curate.mesh.decompose import _clean_hull, run_coacd_measured
 
     src = trimesh.Trimesh(mesh.vertices @ rotation, mesh.faces, process=False)
     parts, outcome, cpu = run_coacd_measured(src, COACD_DEFAULTS, timeout_s, label="coacd-defaults")
-    hulls = []
+    hulls, flat = [], 0
     for v, _ in parts or []:
         try:
             hulls.append(_clean_hull(v @ rotation.T))
         except ValueError:
-            pass  # a flat sliver; CoACD's own output, not counted
-    return hulls, cpu, outcome
+            flat += 1
+    return hulls, cpu, outcome, flat
 
 
 def collision_comparison(recipe_path: Path, ids: list[str], timeout_s: float) -> None:
@@ -119,12 +123,14 @@ def collision_comparison(recipe_path: Path, ids: list[str], timeout_s: float) ->
         t_stage = time.perf_counter() - t
         ours = max(stats["p95_error_mm"], stats["miss_max_mm"])
         t = time.perf_counter()
-        ref, _, outcome = _coacd_defaults(mesh, rot, timeout_s)
+        ref, _, outcome, flat = _coacd_defaults(mesh, rot, timeout_s)
         t_ref = time.perf_counter() - t
         err_ref = (_score(measure_error(mesh, ref, cfg.error_samples, derive_seed(recipe.seed, "coacd", oid)))
                    if ref else float("nan"))
         rows.append((oid, t_stage, ours, len(hulls), t_ref, err_ref, len(ref)))
         note = "" if outcome == "ok" else f"  ({outcome[:40]})"
+        if flat:
+            note += f"  ({flat} flat CoACD part(s) dropped)"
         print(f"{oid:<26} {len(mesh.faces):>6} | {t_stage:>8.2f} {len(hulls):>5} {ours:>7.3f} "
               f"{stats.get('chosen', ''):<14} | {t_ref:>8.2f} {len(ref):>5} {err_ref:>7.3f} | "
               f"{t_ref / t_stage:>5.1f}x{note}", flush=True)

@@ -131,7 +131,6 @@ def key_for(record: SourceRecord, recipe: Recipe) -> tuple[str, list[dict[str, s
     return object_key([h["sha256"] for h in hashes], params, orientation_seed(recipe.seed, record)), hashes
 
 
-
 def collision_stage(
     mesh: Any,
     source_rotation: Any,
@@ -141,7 +140,8 @@ def collision_stage(
     memory_bytes: int | None = None,
     path: Any = None,
 ) -> tuple[list, dict[str, Any], list[str]]:
-    """The build's collision stage: decomposition, clipping to the object's box, thinning.
+    """The build's collision stage: the decomposition (its hulls already thinned to
+    ``max_hull_vertices``), then every hull clipped to the object's box.
 
     Args:
         mesh: the scaled, settled solid (``trimesh.Trimesh``, metres).
@@ -154,13 +154,13 @@ def collision_stage(
 
     Returns:
         ``(hulls, stats, flags)``: the hulls and stats as :func:`curate.mesh.decompose.decompose`
-        gives them, with the error re-measured when clipping or thinning changed the hulls (the
-        stats describe the hulls that are written), and the object's flags from this stage
-        (the decomposition's, then ``hulls_thinned`` / ``hulls_clipped``).
+        gives them, with the error re-measured when clipping changed the hulls (the stats
+        describe the hulls that are written), and the object's flags from this stage (the
+        decomposition's, then ``hulls_clipped``).
     """
     import numpy as np
 
-    from curate.mesh.decompose import decompose, measure_error, thin_hulls
+    from curate.mesh.decompose import decompose, measure_error
 
     cfg = recipe.decompose
     hulls, cstats = decompose(
@@ -171,15 +171,12 @@ def collision_stage(
     hulls, clipped = clip_hulls_to_bounds(hulls, mesh.bounds)
     if not hulls:
         raise StageError("collision", f"{path or record_id}: no hull left inside the object's box")
-    hulls, thinned = thin_hulls(hulls, cfg.max_hull_vertices)
-    if thinned:
-        flags.append("hulls_thinned")
     if clipped:
         flags.append("hulls_clipped")
-    if clipped or thinned:
         cstats.update(measure_error(mesh, hulls, cfg.error_samples, derive_seed(recipe.seed, "hull-error", record_id)))
         cstats["hull_count"] = len(hulls)
     return hulls, cstats, flags
+
 
 def run_stages(
     record: SourceRecord,

@@ -18,21 +18,26 @@ passes ``source_rotation``, and the hulls are turned back. The rungs (see
    crash or hang of ``off`` gets a second, cheap draw.
 3. ``off-pca``: the same with CoACD's principal-axis alignment. It goes first when no source
    frame is known.
-4. ``remesh``: CoACD's manifold remesh at ``preprocess_resolution``, for inputs its own
+4. ``off-fine``: the remesh-off run at half the threshold, after a usable result over the
+   error limit.
+5. ``remesh``: CoACD's manifold remesh at ``preprocess_resolution``, for inputs its own
    manifold check does not accept or that crash it with the remesh off.
-5. ``coarse``: remesh, a coarser concavity threshold and a shorter tree search.
+6. ``coarse``: remesh, a coarser concavity threshold and a shorter tree search.
 
-Each attempt gets at most ``timeout_s`` CPU seconds, and all of them together ``budget_s``:
+The plain run gets at most ``plain_timeout_s`` CPU seconds, every other attempt ``timeout_s``,
+and all of them together ``budget_s``:
 CPU time rather than wall-clock time, so a machine busy with other work does not cut an attempt
 short and change which rung wins. Every hull is
 clipped to the mesh's bounding box: a hull of the mesh's own points cannot leave it, so what
 does is remesh inflation, which would change the object's size and lift it off the ground.
 Every attempt is measured (hull count, hull volume over mesh volume, distance error both ways),
-and the first one within the limits is kept. A result with more than ``max_hulls`` hulls is
-re-run with CoACD's own cap (flag ``coacd_capped``). If that run fails, the closest hulls are
-merged here instead (flag ``hulls_merged``). When no rung is within the limits, the most
-accurate usable result wins, and when nothing beats it, the mesh's convex hull is used (flag
-``hull_fallback``).
+and the first one within the error limit (``max_error_mm``) is kept. CoACD gets a faithful
+decimation of a large mesh (``input_faces``); the error is measured against the full one. A
+result with more than ``max_hulls`` hulls is merged here, the pairs that add the least error
+first (flag ``hulls_merged``); if that is over the limit, the merge's hulls at up to
+``max_hulls_over_limit`` are tried (flag ``hulls_over_cap``), then a finer CoACD run
+(``off-fine``). When nothing is within the limit, the most accurate usable result wins, and
+when nothing beats it, the mesh's convex hull is used (flag ``hull_fallback``).
 """
 
 from __future__ import annotations
@@ -207,7 +212,8 @@ class Rung(NamedTuple):
     role: str = "plain"
     """``"plain"``: the first run; ``"retry"``: another draw, run only when the plain runs so
     far failed (crash, timeout, nothing usable); ``"refine"``: a finer run, only when the plain
-    result was usable but over the error limit; ``"fallback"``: always, until one is within it."""
+    result was usable but over the error limit; ``"fallback"``: only while no run so far gave
+    anything usable."""
 
 
 def ladder(cfg: DecomposeConfig, seed: int, source_frame: bool = True) -> list[Rung]:
@@ -417,8 +423,6 @@ def measure_error(
     shaved.
     ``hull_volume_ratio``: the sum of hull volumes over the mesh volume.
     """
-    import open3d as o3d
-
     n = max(int(n_samples), 16)
     combined = trimesh.util.concatenate(hulls)
     owner = np.repeat(np.arange(len(hulls)), [len(h.faces) for h in hulls])
@@ -431,13 +435,7 @@ def measure_error(
             depth = (pts @ normals.T + offsets).max(axis=1)
             keep &= ~((depth <= _INSIDE_EPS) & (src != j))
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)),
-    )
-    query = o3d.core.Tensor(pts[keep].astype(np.float32))
-    signed = scene.compute_signed_distance(query, nthreads=1).numpy().astype(np.float64)
+    signed = _surface_distance(mesh)(pts[keep])
     excess = signed[signed > 0]
     if len(excess) == 0:
         excess = np.zeros(1)
@@ -477,8 +475,8 @@ def merge_hulls(
     keeps the hulls where the shape needs them (a bowl's 55 CoACD hulls merged to 32: 1.41 mm
     against 1.77 mm by volume; docs/collision.md). Only neighbours are paired (boxes less than
     ``_MERGE_REACH`` of the object's size apart; every pair when no neighbours are left):
-    CoACD's parts share their cut planes, so neighbours touch, and a 57-hull Rubik's cube
-    merged 4x faster than with every pair in reach of every other. Merged hulls are thinned
+    CoACD's parts share their cut planes, so neighbours touch, and with a reach of a tenth of
+    the size a bowl's merge took 3x as long (1.24 s against 0.42 s). Merged hulls are thinned
     to ``max_vertices`` (0 = no limit). Deterministic: ties go to the lowest pair.
 
     Args:
@@ -616,12 +614,6 @@ def thin_hull(hull: trimesh.Trimesh, max_vertices: int) -> tuple[trimesh.Trimesh
     out = trimesh.convex.convex_hull(v[sorted(keep)])
     out.metadata["thinned"] = True
     return out, True
-
-
-def thin_hulls(hulls: list[trimesh.Trimesh], max_vertices: int) -> tuple[list[trimesh.Trimesh], bool]:
-    """:func:`thin_hull` on each hull; (hulls, whether any changed)."""
-    out = [thin_hull(h, max_vertices) for h in hulls]
-    return [h for h, _ in out], any(c for _, c in out)
 
 
 # A decimated vertex or face centre may lie this share of the largest extent off the full mesh
