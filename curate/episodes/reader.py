@@ -74,11 +74,19 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
 
 
 def _metadata_record(path: Path) -> dict[str, str]:
+    return _metadata_and_topics(path)[0]
+
+
+def _metadata_and_topics(path: Path) -> tuple[dict[str, str], set[str]]:
+    """The raw ``curate.episode`` metadata record and the topics of the file's channels, from
+    one open of its summary."""
     with open(path, "rb") as fh:
         reader = _open_reader(path, fh)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()} if summary is not None else set()
         for m in reader.iter_metadata():
             if m.name == schemas.METADATA_NAME:
-                return dict(m.metadata)
+                return dict(m.metadata), topics
     raise LogError(f"{path}: no {schemas.METADATA_NAME!r} metadata record: not a curate episode log")
 
 
@@ -118,8 +126,15 @@ def apply_part(value: Any, message: dict[str, Any], where: str = "observation pa
     """
     import numpy as np
 
+    return _part_value(value, message, np.float32, where)
+
+
+def _part_value(value: Any, message: dict[str, Any], dtype: Any, where: str) -> Any:
+    """:func:`apply_part` with the values as ``dtype``."""
+    import numpy as np
+
     shape = tuple(message["shape"])
-    data = np.asarray(message["data"], dtype=np.float32)
+    data = np.asarray(message["data"], dtype=dtype)
     cols = message.get("columns")
     if cols is None:
         return data.reshape(shape)
@@ -210,11 +225,11 @@ def read_episode(path: str | Path, topics: Iterable[str] | None = None) -> Episo
     ``data``); ``/observation/vectors`` itself is kept only when ``topics`` names it.
     """
     path = Path(path)
-    record = _metadata_record(path)
+    record, channel_topics = _metadata_and_topics(path)
     ep = Episode(path=path, metadata=_decode_metadata(record))
     constant = {k: record[k] for k in schemas.INFO_FROM_METADATA if k in record}
     want = None if topics is None else set(topics)
-    poses = not ({"/object/pose", "/gripper/pose"} & _channel_topics(path)) and (
+    poses = not ({"/object/pose", "/gripper/pose"} & channel_topics) and (
         want is None or bool({"/object/pose", "/gripper/pose"} & want))
     read = None if want is None else set(want)
     if read is not None:
@@ -265,16 +280,10 @@ def _whole_part(parts: dict[str, Any], topic: str, msg: dict[str, Any], path: Pa
     JSON text gives (not float32), so the values are those of a log written whole."""
     import numpy as np
 
-    cols = msg.get("columns")
-    if cols is None:
-        parts[topic] = np.asarray(msg["data"], dtype=np.float64).reshape(msg["shape"])
-        return msg
-    prev = parts.get(topic)
-    if prev is None or list(prev.shape) != list(msg["shape"]):
-        raise LogError(f"{path}: {topic} at step {msg['step']}: columns of a part not written whole before")
-    value = prev.copy()
-    value[:, cols] = np.asarray(msg["data"], dtype=np.float64).reshape(len(cols), prev.shape[0]).T
+    value = _part_value(parts.get(topic), msg, np.float64, f"{path}: {topic} at step {msg['step']}")
     parts[topic] = value
+    if msg.get("columns") is None:
+        return msg
     return {k: v for k, v in msg.items() if k not in ("columns", "data")} | {"data": value.reshape(-1).tolist()}
 
 
@@ -302,12 +311,6 @@ def _fill_motion_pose(motion: dict[str, Any], tf: dict[str, Any]) -> None:
     for frame, (p, q) in _tf_poses(tf).items():
         motion[f"{frame}_position"] = p
         motion[f"{frame}_quaternion"] = q
-
-
-def _channel_topics(path: Path) -> set[str]:
-    with open(path, "rb") as fh:
-        summary = _open_reader(path, fh).get_summary()
-        return {c.topic for c in summary.channels.values()} if summary is not None else set()
 
 
 def expand_logs(paths: Iterable[str | Path]) -> list[Path]:
