@@ -4,7 +4,8 @@
         [--episodes 24] [--batch-size 64] [--policy-dir policies/pin4x4-sac] [--train-steps 0]
 
 - env transitions per second with 1 and 2 rollout worker processes (the stochastic actor,
-  the same tasks in both runs) and the speedup;
+  the same tasks in both runs) and the speedup; with ``--exact-too``, also 2 workers in the
+  exact mode (``early_exit=False``) on the same tasks, and the early exit's ratio;
 - SAC updates per second at the chosen batch size (learner process, one thread);
 - replay-buffer bytes per transition (and what a copied point cloud would have cost);
 - the wall time until the policy first beat passive on the held-out validation objects:
@@ -40,12 +41,14 @@ from curate.seeding import derive_seed  # noqa: E402
 from curate.sim.env import EnvConfig, select_objects  # noqa: E402
 
 
-def transitions_per_second(manifest: Path, ids: list[str], workers: int, episodes: int, folder: Path) -> float:
+def transitions_per_second(manifest: Path, ids: list[str], workers: int, episodes: int, folder: Path,
+                           early_exit: bool = True) -> float:
     lay = ObsLayout()
+    torch.manual_seed(0)
     sac = SAC(lay, SACConfig())
     weights = folder / "bench.safetensors"
     publish_weights(weights, 0, sac.actor)
-    spec = WorkerSpec(str(manifest), "all", dataclasses.asdict(EnvConfig(yaw_range_deg=45.0)),
+    spec = WorkerSpec(str(manifest), "all", dataclasses.asdict(EnvConfig(yaw_range_deg=45.0, early_exit=early_exit)),
                       dataclasses.asdict(lay), sac.config.hidden, (), str(weights), "")
     pool = RolloutPool(spec, workers, [derive_seed(0, "worker", str(i)) for i in range(max(1, workers))])
     tasks = [Task(episode=k, stage="2", object_id=ids[k % len(ids)], seed=derive_seed(0, "bench", str(k)), mode="gwl")
@@ -90,6 +93,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=SACConfig().batch_size)
     ap.add_argument("--policy-dir", default=None, help="a trained run whose progress.json gives the time to beat passive")
     ap.add_argument("--train-steps", type=int, default=0, help="run a short training here to time it instead")
+    ap.add_argument("--exact-too", action="store_true", help="also time 2 workers with early_exit=False")
     a = ap.parse_args()
     from curate.manifest import load_manifest
 
@@ -98,7 +102,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         r1 = transitions_per_second(manifest, ids, 1, a.episodes, Path(tmp))
         r2 = transitions_per_second(manifest, ids, 2, a.episodes, Path(tmp))
+        rx = transitions_per_second(manifest, ids, 2, a.episodes, Path(tmp), early_exit=False) if a.exact_too else None
     print(f"env transitions/s: 1 worker {r1:.2f}, 2 workers {r2:.2f}  (speedup {r2 / r1:.2f}x)")
+    if rx is not None:
+        print(f"env transitions/s, 2 workers, exact mode (no early exit): {rx:.2f}  (early exit {r2 / rx:.2f}x)")
     ups = updates_per_second(a.batch_size)
     print(f"SAC updates/s at batch {a.batch_size}: {ups:.1f}  ({1000 / ups:.0f} ms per update, one thread)")
     lay = ObsLayout()

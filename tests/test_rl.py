@@ -28,7 +28,7 @@ def _tiny_cfg(manifest: Path, out: Path, **kw):
 
     base = dict(manifest=str(manifest), out=str(out), steps=36, workers=0, warm_start="none",
                 val_split="", final_eval=False, progress=False, learning_starts=8, utd=4.0,
-                self_buffer=2000, pre_buffer=200, log_share=0.2, split="all", checkpoint_s=1e9)
+                self_buffer=2000, pre_buffer=20, log_share=0.2, split="all", checkpoint_s=1e9)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -125,17 +125,22 @@ def test_tiny_run_changes_every_network(tiny_run):
 def test_curriculum_stages_in_order(tiny_run):
     tr, _, _, out = tiny_run
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    collected = [r for r in rows if r["stage"] == "pre-collect"]
+    rows = [r for r in rows if r["stage"] != "pre-collect"]
     stages = [r["stage"] for r in rows]
     first = {s: stages.index(s) for s in ("1", "pre", "2")}
     assert first["1"] < first["pre"] < first["2"]
     assert stages == sorted(stages, key=lambda s: ("1", "pre", "2").index(s))
+    # The pre-collected buffer is filled after the air-only stage, before stage 2.
+    assert collected and all(r["demo"] for r in collected)
     modes = {r["stage"]: set() for r in rows}
     for r in rows:
         modes[r["stage"]].add(r["mode"])
     assert modes["1"] <= {"GtL"} and modes["pre"] <= {"GwL", "GtL"}
     budgets = tr.budgets()
     assert all(tr.progress.stage_steps[s] >= budgets[s] for s in budgets)
-    assert len(tr.pre_buf) == min(tr.pre_buf.capacity, tr.progress.stage_steps["pre"])
+    assert len(tr.pre_buf) == tr.pre_buf.capacity == tr.progress.pre_collected
+    assert (out / "pre_actor.safetensors").is_file() and (out / "stage1.safetensors").is_file()
     assert (out / "policy.safetensors").is_file() and (out / "curve.png").is_file()
     assert list((out / "mcap").glob("*.mcap")), "a sampled share of episodes goes to MCAP"
     assert list((out / "tb").iterdir()), "TensorBoard scalars"
@@ -183,7 +188,8 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path):
     cmd = [sys.executable, "-m", "curate.cli", "train", "--manifest", str(small_manifest), "--out", str(out),
            "--steps", "60", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
            "--no-progress", "--learning-starts", "8", "--batch-size", "8", "--hidden", "32",
-           "--checkpoint-s", "0", "--split", "all", "--no-tensorboard", "--log-share", "0"]
+           "--checkpoint-s", "0", "--split", "all", "--no-tensorboard", "--log-share", "0",
+           "--pre-buffer", "20"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 300
@@ -253,7 +259,8 @@ def test_resume_from_committed_files_alone(tiny_run, tmp_path: Path):
     tr, _, _, out = tiny_run
     moved = tmp_path / "moved"
     moved.mkdir()
-    for name in ("config.json", "progress.json", "resume.safetensors", "policy.safetensors"):
+    for name in ("config.json", "progress.json", "resume.safetensors", "policy.safetensors",
+                 "pre_actor.safetensors", "stage1.safetensors"):
         shutil.copy(out / name, moved / name)
     before = json.loads((moved / "progress.json").read_text())
     cfg = _tiny_cfg(Path(tr.cfg.manifest), moved, stage="2", steps=before["stage_steps"]["2"] + 6, resume=True,
@@ -273,4 +280,148 @@ def test_resume_from_committed_files_alone(tiny_run, tmp_path: Path):
     after = json.loads((moved / "progress.json").read_text())
     assert after["stage_steps"]["2"] >= before["stage_steps"]["2"] + 6
     assert after["episodes"] > before["episodes"]
-    assert len(tr2.pre_buf) == 0                           # the buffers were not committed
+    # The pre-collected buffer was not committed: it is collected again with the committed
+    # air-only actor, and the stretch says what the resume lost.
+    assert len(tr2.pre_buf) == tr2.pre_buf.capacity
+    assert after["stretches"][-1]["from"] == "committed" and after["stretches"][-1]["lost"]
+    assert after["stretches"][-1]["transitions"] >= 6
+    # Without the air-only actor there is no way to rebuild it: said, not skipped.
+    (moved / "pre_actor.safetensors").unlink()
+    shutil.rmtree(moved / "checkpoint")
+    tr3 = Trainer(_tiny_cfg(Path(tr.cfg.manifest), moved, stage="2", steps=after["stage_steps"]["2"] + 6,
+                            resume=True, tensorboard=False, log_share=0.0), SACConfig(batch_size=16, hidden=64))
+    with pytest.raises(Exception, match="without pre"):
+        tr3.run()
+
+
+# ------------------------------------------------------------------------------------------
+# The trainer's fixes (issue #16): entropy against reward, chi heads, applied actions, the
+# UTD ratio, paired validation, budgets on a finished run.
+def test_entropy_bonus_is_a_small_share_of_the_success_gap():
+    from curate.rl.sac import SAC, SUCCESS_GAP, SACConfig
+
+    cfg = SACConfig()
+    lay = ObsLayout()
+    torch.manual_seed(0)
+    sac = SAC(lay, cfg)
+    obs = torch.randn(256, lay.size) * 0.05
+    _, logp, _ = sac.actor.sample(obs)
+    h0 = float(-logp.detach().mean())
+    gap = SUCCESS_GAP * cfg.reward_scale
+    assert 15.0 < h0 < 30.0                                   # a fresh actor: about 22.6 nats
+    assert cfg.alpha_init * h0 <= 0.05 * gap                  # 5% of what success is worth
+    assert cfg.alpha_max * lay.action_size <= 0.05 * gap      # the cap holds at the -A target
+    assert sac.alpha_opt.param_groups[0]["lr"] == cfg.alpha_lr != 0
+    # alpha never rises over its cap, whatever the entropy does.
+    with torch.no_grad():
+        sac.log_alpha.fill_(float(np.log(cfg.alpha_max)) + 1.0)
+    k = lay.compact_size()
+    buf = ReplayBuffer(64, lay)
+    for i in range(64):
+        buf.add(np.random.default_rng(i).normal(0, 0.01, k), np.full(34, 0.01), np.zeros(2), np.zeros(k), 1.0, 0)
+    table = ObjectTable()
+    table.add("x", np.zeros(512))
+    out = sac.update(MixedSampler([buf], table, lay, 0).sample(16))
+    assert sac.alpha <= cfg.alpha_max * (1 + 1e-6)
+    assert "entropy/alpha_x_H" in out and "entropy/share_of_success_gap" in out
+
+
+def test_fresh_actor_fires_chi_at_the_configured_rate():
+    from curate.rl.sac import SAC, SACConfig
+
+    lay = ObsLayout()
+    torch.manual_seed(1)
+    sac = SAC(lay, SACConfig(chi1_init_p=0.15, chi2_init_p=0.05))
+    obs = torch.randn(4000, lay.size) * 0.05
+    u, _, mean_u = sac.actor.sample(obs, generator=torch.Generator().manual_seed(0))
+    fired = (u[:, lay.n_pins:] > 0).float().mean(0)
+    assert abs(float(fired[0]) - 0.15) < 0.03 and abs(float(fired[1]) - 0.05) < 0.02
+    assert (mean_u[:, lay.n_pins:] < 0).all()                 # the mean action waits
+
+
+def _step_env(env, seed: int, chi1: float, chi2: float):
+    obs, _ = env.reset(seed=seed)
+    a = np.concatenate([np.full(env.n_pins, 0.07), [chi1, chi2]]).astype(np.float32)  # pins past travel
+    return env.step(a)[4]
+
+
+def test_info_reports_the_action_the_mode_applied(small_manifest: Path):
+    from curate.sim.env import PinPressionEnv
+
+    cases = [("gtl", 0.9, 0.1, (0.9, 1.0)),        # gtl: chi1 alone ends, as chi1 + chi2 in gwl
+             ("chi1_1", 0.1, 0.1, (1.0, 0.1)),     # forced lift at step 0
+             ("chi1_0", 0.9, 0.1, (0.0, 0.1)),     # lift dropped
+             ("gwl", 0.9, 0.1, (0.9, 0.1))]        # left alone: the raw values
+    for mode, c1, c2, want in cases:
+        env = PinPressionEnv(small_manifest, split="all", mode=mode)
+        info = _step_env(env, 0, c1, c2)
+        env.close()
+        applied = info["applied_action"]
+        assert applied.shape == (env.n_pins + 2,)
+        assert np.allclose(applied[:env.n_pins], 0.055)       # clipped to the travel
+        assert tuple(np.round(applied[env.n_pins:], 6)) == pytest.approx(want), mode
+
+
+def test_rollouts_store_the_applied_action(small_manifest: Path):
+    from curate.rl.rollout import Runner, Task, WorkerSpec
+    from curate.sim.env import EnvConfig
+
+    lay = ObsLayout()
+    spec = WorkerSpec(str(small_manifest), "all", dataclasses_asdict(EnvConfig()), dataclasses_asdict(lay),
+                      32, (), "", "")
+    r = Runner(spec, 0, 0)
+    try:
+        oid = r.env.object_ids[0]
+        out = r.run(Task(episode=0, stage="1", object_id=oid, seed=0, mode="gtl", policy="scripted:all-1"))
+    finally:
+        r.close()
+    # scripted:all-1 raises chi1 at once; in gtl that ended the episode, stored as chi1 + chi2.
+    assert len(out.action) == 1 and out.action[0, lay.n_pins + 1] == 1.0
+
+
+def dataclasses_asdict(x):
+    import dataclasses
+
+    return dataclasses.asdict(x)
+
+
+def test_updates_per_transition_is_a_real_ratio(small_manifest: Path, tmp_path: Path):
+    from curate.rl.sac import SACConfig
+    from curate.rl.train import Trainer
+
+    tr = Trainer(_tiny_cfg(small_manifest, tmp_path / "utd", stage="1", utd=0.5, learning_starts=0,
+                           tensorboard=False, log_share=0.0), SACConfig(batch_size=4, hidden=32))
+    tr.self_buf.add(np.zeros(tr.layout.compact_size()), np.zeros(34), np.zeros(2),
+                    np.zeros(tr.layout.compact_size()), 1.0, 0)
+    tr.publish = lambda: None
+    for _ in range(7):
+        tr.learn(1)                  # 1-step episodes: round(0.5) = 0 would make no update
+    assert tr.progress.updates == 3 and tr.progress.update_credit == pytest.approx(0.5)
+    tr.cfg.utd = 1.0
+    tr.learn(5)
+    assert tr.progress.updates == 3 + 5  # (0.5 + 5) whole updates: 5, credit 0.5 kept
+    assert "upd" in tr.postfix() and tr.postfix()["upd"] == "8"
+
+
+def test_validation_is_paired_against_passive():
+    from curate.rl.train import paired_counts
+
+    a = [True, True, False, False, True]
+    b = [True, False, True, False, False]
+    assert paired_counts(a, b) == (2, 1)
+    assert paired_counts(a, None) == (0, 0)
+    from curate.rl.train import TrainConfig
+
+    cfg = TrainConfig()
+    assert len(cfg.val_yaws) * 19 >= 76                       # unseen:pybullet x 4 yaws
+
+
+def test_more_steps_on_a_finished_run_extend_stage_2(tiny_run):
+    tr, _, _, _ = tiny_run
+    p = tr.progress
+    assert all(p.stage_done.values())
+    old = dict(p.stage_steps)
+    tr.cfg.steps = sum(old.values()) + 40
+    b = tr.budgets()
+    assert b["1"] == old["1"] and b["pre"] == old["pre"]      # finished stages keep their steps
+    assert b["2"] == old["2"] + 40

@@ -218,3 +218,44 @@ def test_other_grids(manifest, grid):
         touching = {c["pin"] for c in e.snapshot()["contacts"]}
         assert len(touching) == 4
     e.close()
+
+
+def _episode(env, policy, object_id, seed):
+    from curate.eval import run_episode
+
+    res = run_episode(env, policy, object_id, seed, 0)
+    ext = env._exit_extensions if env._exit_extensions is not None else env._engine.slot_extensions()
+    return res, np.asarray(ext), env._exit_extensions is not None
+
+
+class _OpenLift:
+    """Lifts at once with every pin retracted: the object stays on the ground."""
+
+    name = "open-lift"
+    gripper = "pin"
+
+    def reset(self, seed):
+        pass
+
+    def act(self, obs):
+        return np.concatenate([np.zeros(32), [1.0, 1.0]]).astype(np.float32)
+
+
+@pytest.mark.parametrize("policy", ["open-lift", "passive"])
+def test_early_exit_gives_the_exact_outcome(manifest, policy):
+    """A certain failure stops early and reports what the full lift reports; a held object
+    never takes the exit (docs/physics.md, "Early exit")."""
+    pol = _OpenLift() if policy == "open-lift" else get_policy(policy)
+    runs = {}
+    for exit_on in (False, True):
+        env = PinPressionEnv(manifest, split="all", config=EnvConfig(early_exit=exit_on))
+        runs[exit_on] = _episode(env, pol, env.object_ids[0], 7)
+        env.close()
+    (a, ext_a, took_a), (b, ext_b, took_b) = runs[False], runs[True]
+    assert not took_a
+    assert took_b == (policy == "open-lift")
+    assert a["success"] == (policy == "passive")
+    for k in ("success", "Q1", "T_grasp", "T_lift", "mode", "steps", "penetration_m"):
+        assert a[k] == b[k], k
+    assert np.allclose(ext_a, ext_b, atol=1e-6)
+    assert b["return"] == pytest.approx(a["return"], abs=1e-6)

@@ -146,21 +146,28 @@ def bytes_per_transition(layout: ObsLayout) -> int:
 class MixedSampler:
     """Samples a batch from several buffers in proportion to their capacities (the paper: 50,000
     self-exploration and 5,000 pre-collected transitions, so about 1 in 11 comes from the
-    fixed buffer). An empty buffer gives its share to the others."""
+    fixed buffer), or in fixed ``shares``. An empty buffer gives its share to the others."""
 
-    def __init__(self, buffers: list[ReplayBuffer], table: ObjectTable, layout: ObsLayout, seed: int):
+    def __init__(self, buffers: list[ReplayBuffer], table: ObjectTable, layout: ObsLayout, seed: int,
+                 shares: list[float] | None = None):
         self.buffers = buffers
         self.table = table
         self.layout = layout
         self.rng = np.random.default_rng(seed)
+        self.shares = shares
+        """Fixed share of each batch per buffer (None: by capacity)."""
 
     def counts(self, batch_size: int) -> list[int]:
-        """How many of ``batch_size`` each buffer gives (a multinomial draw over capacities)."""
+        """How many of ``batch_size`` each buffer gives (a multinomial draw over capacities or
+        the fixed shares)."""
         live = [b for b in self.buffers if len(b) > 0]
         if not live:
             raise ValueError("all replay buffers are empty")
-        caps = np.array([b.capacity if len(b) > 0 else 0 for b in self.buffers], dtype=np.float64)
-        return [int(x) for x in self.rng.multinomial(batch_size, caps / caps.sum())]
+        base = self.shares if self.shares is not None else [b.capacity for b in self.buffers]
+        w = np.array([float(x) if len(b) > 0 else 0.0 for b, x in zip(self.buffers, base)], dtype=np.float64)
+        if w.sum() <= 0:
+            w = np.array([1.0 if len(b) > 0 else 0.0 for b in self.buffers])
+        return [int(x) for x in self.rng.multinomial(batch_size, w / w.sum())]
 
     def sample(self, batch_size: int) -> Batch:
         parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "action", "reward", "done", "object_index", "demo")}

@@ -2,7 +2,7 @@
 
 Two levels (docs/training.md):
 
-- **Full** (``checkpoint/``, not committed): every network with its target, the optimisers,
+- **Full** (``checkpoint/``, or ``--checkpoint-dir``; not committed): every network with its target, the optimisers,
   alpha, both buffers, the object table, the sampler and task RNG states and the progress.
   A checkpoint is written into a fresh ``ckpt-<n>`` folder and then published by atomically
   replacing ``checkpoint/LATEST``; a kill mid-write leaves the previous one in force.
@@ -105,6 +105,7 @@ def _progress_dict(tr: Any) -> dict[str, Any]:
     import time
 
     p = tr.progress
+    tr.update_stretch()
     p.elapsed_s = tr.elapsed()
     tr._t0 = time.monotonic()
     p.sampler_rng = tr.sampler.rng.bit_generator.state
@@ -116,7 +117,7 @@ def save(tr: Any) -> None:
     """A full checkpoint plus the committed files; atomic at every level."""
     import time
 
-    ck = tr.out / "checkpoint"
+    ck = tr.ckpt_dir
     ck.mkdir(parents=True, exist_ok=True)
     prog = _progress_dict(tr)
     n = int(time.time() * 1000)
@@ -129,6 +130,7 @@ def save(tr: Any) -> None:
     save_tensors(state, tmp / "state.safetensors")
     arrays = {f"self.{k}": v for k, v in tr.self_buf.state_dict().items()}
     arrays.update({f"pre.{k}": v for k, v in tr.pre_buf.state_dict().items()})
+    arrays.update({f"prefifo.{k}": v for k, v in tr.pre_fifo.state_dict().items()})
     arrays.update(tr.table.state_dict())
     with open(tmp / "buffers.npz", "wb") as fh:
         np.savez(fh, **arrays)
@@ -158,7 +160,7 @@ def _apply_progress(tr: Any, d: dict[str, Any]) -> None:
 def load(tr: Any) -> str:
     """Resume ``tr`` from its run folder: the full checkpoint if there is one, else the
     committed files. Returns which ("full" or "committed")."""
-    ck = tr.out / "checkpoint"
+    ck = tr.ckpt_dir
     latest = ck / "LATEST"
     if latest.is_file():
         folder = ck / latest.read_text().strip()
@@ -171,12 +173,14 @@ def load(tr: Any) -> str:
             arrays = {k: z[k] for k in z.files}
         tr.self_buf.load_state_dict({k[5:]: v for k, v in arrays.items() if k.startswith("self.")})
         tr.pre_buf.load_state_dict({k[4:]: v for k, v in arrays.items() if k.startswith("pre.")})
+        if any(k.startswith("prefifo.") for k in arrays):
+            tr.pre_fifo.load_state_dict({k[8:]: v for k, v in arrays.items() if k.startswith("prefifo.")})
         tr.table.load_state_dict(arrays)
         _apply_progress(tr, json.loads((folder / "progress.json").read_text()))
         return "full"
     committed = tr.out / "resume.safetensors"
     if not committed.is_file() or not (tr.out / "progress.json").is_file():
-        raise CurateError(f"{tr.out}: nothing to resume (no checkpoint/LATEST and no resume.safetensors + progress.json)")
+        raise CurateError(f"{tr.out}: nothing to resume (no {tr.ckpt_dir}/LATEST and no resume.safetensors + progress.json)")
     state = load_tensors(committed)
     s = tr.sac
     for name, net in (("actor", s.actor), ("q1", s.q1), ("q2", s.q2), ("encoder", s.encoder)):
@@ -187,18 +191,45 @@ def load(tr: Any) -> str:
     with torch.no_grad():
         s.log_alpha.copy_(state["log_alpha"].reshape(()))
     _apply_progress(tr, json.loads((tr.out / "progress.json").read_text()))
-    # The buffers are gone: a finished warm start or stage still counts as done, the
-    # buffers refill from rollouts (the demonstrations are not replayed).
+    # The buffers are gone: a finished warm start or stage still counts as done and the FIFO
+    # refills from rollouts (the demonstrations are not replayed); the pre-collected buffer
+    # is collected again before stage 2 (Trainer.ensure_pre_buffer). The model card lists
+    # what each resume lost from progress.stretches.
     return "committed"
 
 
 def save_snapshot(tr: Any, name: str) -> None:
-    """The networks at a stage boundary (stage 2 starts from the stage-1 weights)."""
-    save_tensors({k: v for k, v in tr.sac.state_dict().items()}, tr.out / f"snapshot-{name}.safetensors")
+    """The networks at a stage boundary, ``<name>.safetensors`` (stage 2 starts from the
+    stage-1 weights). Committed with the run: a resume on another machine needs it."""
+    save_tensors({k: v for k, v in tr.sac.state_dict().items()}, tr.out / f"{name}.safetensors")
 
 
 def load_snapshot(tr: Any, name: str) -> None:
-    tr.sac.load_state_dict(load_tensors(tr.out / f"snapshot-{name}.safetensors"))
+    path = tr.out / f"{name}.safetensors"
+    if not path.is_file() and (tr.out / f"snapshot-{name}.safetensors").is_file():
+        path = tr.out / f"snapshot-{name}.safetensors"  # runs from before the snapshot was committed
+    if not path.is_file():
+        raise CurateError(f"{tr.out}: the {name} networks ({name}.safetensors) are gone; the next stage "
+                          "cannot start from them")
+    tr.sac.load_state_dict(load_tensors(path))
+
+
+def actor_state(tr: Any) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in tr.sac.actor.state_dict().items()}
+
+
+def restore_actor(tr: Any, state: dict[str, torch.Tensor]) -> None:
+    tr.sac.actor.load_state_dict(state)
+
+
+def save_actor(tr: Any, path: Path) -> None:
+    """The actor alone (the air-only actor of the pre stage), as safetensors."""
+    save_tensors({f"actor.{k}": v for k, v in tr.sac.actor.state_dict().items()}, path)
+
+
+def load_actor(tr: Any, path: Path) -> None:
+    state = load_tensors(path)
+    tr.sac.actor.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("actor.")})
 
 
 def plot_curve(tr: Any) -> None:

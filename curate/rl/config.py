@@ -15,18 +15,33 @@ class SACConfig:
     tau: float = 0.005
     """Polyak factor of the target critics."""
     lr: float = 3e-4
-    """Adam learning rate of actor, critics and alpha."""
+    """Adam learning rate of the actor and the critics."""
     hidden: int = 256
     """Width of the actor and critic heads (the paper's lineage uses 512; 256 halves the
     update cost on a CPU, docs/training.md)."""
     batch_size: int = 64
     """Transitions per update."""
-    alpha_init: float = 0.05
-    """Initial entropy weight (tuned automatically afterwards)."""
+    alpha_init: float = 0.005
+    """Initial entropy weight (tuned automatically afterwards). Set against the reward: a
+    fresh actor has about 22.6 nats of entropy per step, so alpha * H starts at 0.11 per step,
+    under 3% of the 4.0 that success is worth over failure after ``reward_scale``
+    (docs/training.md, "Entropy against reward")."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log(alpha), apart from the networks' ``lr``."""
+    alpha_max: float = 0.0058
+    """Ceiling of alpha: with the entropy target at -A = -34 nats, alpha * |H| stays under
+    0.197 per step, under 5% of the success gap, even where the auto-tuning would raise alpha."""
     target_entropy: float | None = None
     """Entropy target; None is -A (the action size)."""
     reward_scale: float = 1e-3
-    """Rewards are multiplied by this before learning (the env's are in the thousands)."""
+    """Rewards are multiplied by this before learning (the env's are in the thousands: success
+    against failure is 4,000 before it, 4.0 after)."""
+    chi1_init_p: float = 0.15
+    """Probability that a freshly initialised actor raises chi1 (lift) at a step: its mean and
+    spread start at a value that fires this often whatever the observation."""
+    chi2_init_p: float = 0.05
+    """The same for chi2 (stop). With 0.15 and 0.05 a fresh gtl episode lasts about 5 steps
+    and most gwl episodes lift before C (an untuned head fires either chi 74% of steps)."""
     bc_weight: float = 1.0
     """Weight of the behaviour-cloning term on demonstration transitions (0: pure SAC)."""
     grad_clip: float = 10.0

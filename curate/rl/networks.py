@@ -209,13 +209,35 @@ class Trunk(nn.Module):
 class Actor(nn.Module):
     """Squashed Gaussian policy: (B, size) -> a unit-space action in (-1, 1)^A."""
 
-    def __init__(self, layout: ObsLayout, hidden: int = 512, mask: np.ndarray | None = None):
+    def __init__(self, layout: ObsLayout, hidden: int = 512, mask: np.ndarray | None = None,
+                 chi_init_p: tuple[float, float] | None = None):
         super().__init__()
         self.layout = layout
         self.trunk = Trunk(layout, mask)
         self.body = mlp([self.trunk.out_dim, hidden, hidden])
         self.mu = nn.Linear(hidden, layout.action_size)
         self.log_std = nn.Linear(hidden, layout.action_size)
+        if chi_init_p is not None:
+            self.init_chi(*chi_init_p)
+
+    def init_chi(self, p1: float, p2: float, log_std: float = 0.0) -> None:
+        """Start chi1 and chi2 firing with probability ``p1`` and ``p2`` per step.
+
+        A chi fires when its unit action tanh(mu + sigma eps) is above 0 (the env's 0.5), so
+        with sigma = exp(log_std) it fires with probability Phi(mu / sigma). Their rows of the
+        mean and spread heads start with weights near zero and these biases, so the rate holds
+        for every observation until learning moves it."""
+        from statistics import NormalDist
+
+        n = self.layout.n_pins
+        with torch.no_grad():
+            for k, prob in ((n, p1), (n + 1, p2)):
+                if not 0.0 < prob < 1.0:
+                    raise ValueError(f"chi firing probability must be in (0, 1), not {prob}")
+                self.mu.weight[k].mul_(0.01)
+                self.log_std.weight[k].mul_(0.01)
+                self.mu.bias[k] = float(np.exp(log_std)) * NormalDist().inv_cdf(prob)
+                self.log_std.bias[k] = log_std
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.body(self.trunk(obs))

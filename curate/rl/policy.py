@@ -33,7 +33,7 @@ class SACPolicy:
 
     def __init__(self, actor: Actor, name: str = "sac", deterministic: bool = True,
                  encoder: torch.nn.Module | None = None, env_overrides: dict[str, Any] | None = None,
-                 encoder_points: int = 512):
+                 encoder_points: int = 512, noise: float = 1.0):
         self.actor = actor.eval()
         self.layout: ObsLayout = actor.layout
         self.name = name
@@ -41,6 +41,9 @@ class SACPolicy:
         self.encoder = encoder.eval() if encoder is not None else None
         self.encoder_points = encoder_points
         """Points the end-to-end encoder sees (curate.rl.encoders.prepare_points)."""
+        self.noise = float(noise)
+        """Scale of the actor's spread when sampling (1: its own; the pre-collected buffer's
+        collection uses less)."""
         self.env_overrides = dict(env_overrides or {})
         """EnvConfig fields the policy runs with that are not physics: the encoder, and the
         mode of a chi1 ablation."""
@@ -71,8 +74,15 @@ class SACPolicy:
             fs = self.layout.feature_slice
             x = x.clone()
             x[0, fs] = self._feature
-        u, _, mean_u = self.actor.sample(x, generator=self._gen)
-        a = self.layout.from_unit(mean_u if self.deterministic else u)
+        if self.deterministic:
+            u = torch.tanh(self.actor(x)[0])
+        elif self.noise != 1.0:
+            mu, log_std = self.actor(x)
+            eps = torch.randn(mu.shape, generator=self._gen, dtype=mu.dtype)
+            u = torch.tanh(mu + self.noise * log_std.exp() * eps)
+        else:
+            u = self.actor.sample(x, generator=self._gen)[0]
+        a = self.layout.from_unit(u)
         return a[0].numpy().astype(np.float32)
 
 

@@ -68,6 +68,9 @@ class Task:
     """Write this episode to MCAP."""
     yaw: float | None = None
     """Object yaw in degrees (None: the env's seeded draw in its yaw range)."""
+    noise: float = 1.0
+    """``sac`` only: the actor's spread is scaled by this (the pre-collected buffer's
+    low-noise collection)."""
 
 
 @dataclass
@@ -134,7 +137,7 @@ class Runner:
         if task.policy in ("sac", "sac-mean"):
             self._load(task.version)
             policy: Any = SACPolicy(self.actor, deterministic=task.policy == "sac-mean", encoder=self.encoder,
-                                    encoder_points=self.spec.encoder_points)
+                                    encoder_points=self.spec.encoder_points, noise=task.noise)
         elif task.policy.startswith("scripted:"):
             policy = ScriptedPolicy(task.policy.split(":", 1)[1])
         else:
@@ -147,7 +150,9 @@ class Runner:
         def on_step(obs, action, reward, next_obs, terminated, info):
             obs_l.append(self.layout.compact(obs))
             next_l.append(self.layout.compact(next_obs))
-            act_l.append(np.asarray(action, np.float32))
+            # The action the env applied (mode overrides included), not the raw one: a
+            # gtl or chi1_1 transition replayed in stage 2 must mean what gwl would do with it.
+            act_l.append(np.asarray(info.get("applied_action", action), np.float32))
             infos.append({**{k: info.get(k) for k in _INFO_KEYS}, "done": bool(terminated)})
 
         factory = None

@@ -8,7 +8,7 @@ of docs/observation.md. With twin critics Q1, Q2 and their Polyak-averaged targe
     y_e = r_e + gamma (1 - d)  Q_e^j'(s', a')
     L_Q = sum_k [ (Q_g^k(s, a) - y_g)^2 + (Q_e^k(s, a) - y_e)^2 ]      (mean over the batch)
     L_pi = alpha log pi(a|s) - min_k (Q_g^k + Q_e^k)(s, a),   a ~ pi(.|s)
-    L_alpha = -log_alpha (log pi(a|s) + target_entropy)
+    L_alpha = -log_alpha (log pi(a|s) + target_entropy),   alpha <= alpha_max
 
 The twin with the smaller total is taken whole, so the two components stay one consistent
 estimate; the entropy bonus rides on the grasp component once (it is one scalar per step).
@@ -32,6 +32,10 @@ from torch import nn
 from curate.rl.buffers import Batch
 from curate.rl.config import SACConfig
 from curate.rl.networks import Actor, ObsLayout, VectorCritic
+
+SUCCESS_GAP = 4000.0
+"""Grasp reward of a success minus that of a failure, before scaling (2,000 each way;
+docs/observation.md)."""
 
 
 def vector_targets(
@@ -59,7 +63,7 @@ class SAC(nn.Module):
         super().__init__()
         self.layout = layout
         self.config = config
-        self.actor = Actor(layout, config.hidden, mask)
+        self.actor = Actor(layout, config.hidden, mask, (config.chi1_init_p, config.chi2_init_p))
         self.q1 = VectorCritic(layout, config.hidden, mask)
         self.q2 = VectorCritic(layout, config.hidden, mask)
         self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
@@ -77,7 +81,8 @@ class SAC(nn.Module):
             critic_params += list(encoder.parameters())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.lr)
         self.critic_opt = torch.optim.Adam(critic_params, lr=config.lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
+        self._log_alpha_max = float(np.log(config.alpha_max))
 
     @property
     def alpha(self) -> float:
@@ -142,8 +147,15 @@ class SAC(nn.Module):
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
+            with torch.no_grad():
+                self.log_alpha.clamp_(max=self._log_alpha_max)
+            entropy = float(-logp.detach().mean())
+            # The soft value an extra step earns, against what success is worth over failure.
+            gap = SUCCESS_GAP * cfg.reward_scale
             out.update({"loss/actor": float(actor_loss.detach()), "loss/alpha": float(alpha_loss.detach()),
-                        "alpha": self.alpha, "entropy": float(-logp.detach().mean())})
+                        "alpha": self.alpha, "entropy": entropy,
+                        "entropy/alpha_x_H": self.alpha * entropy,
+                        "entropy/share_of_success_gap": self.alpha * abs(entropy) / gap})
 
         # -- targets ---------------------------------------------------------------------
         with torch.no_grad():

@@ -4,10 +4,12 @@ Stages (docs/training.md), each resumable:
 
 1. ``1``: grasp-then-lift only (env mode ``gtl``), into the self-exploration FIFO buffer.
 2. ``pre``: from the stage-1 weights, an air-only policy (mode ``chi1_1``) trains on its own
-   experience; its last ``pre_buffer`` transitions become the fixed pre-collected buffer, and
-   the stage-1 weights are restored afterwards.
+   experience (a FIFO of its own); once it has run its budget, the converged air-only actor
+   collects ``pre_buffer`` low-noise transitions (``pre_noise``) into the fixed pre-collected
+   buffer, as the paper fills it, and the stage-1 weights are restored.
 3. ``2``: mixed grasp-then-lift and grasp-while-lift (mode ``gwl``) from the stage-1 buffer
-   plus the pre-collected one, sampled in proportion to their capacities.
+   plus the pre-collected one (``pre_share`` of each batch; by default in proportion to their
+   capacities, the paper's 1 in 11).
 
 Warm start (on by default, ``--warm-start none`` turns it off; a documented deviation from
 the paper, after IBS-Grasping's expert actions): before stage 1, scripted strategies
@@ -89,10 +91,13 @@ class TrainConfig:
     val_split: str = "unseen"
     """Validation objects: a split name, or a prefix (``unseen`` takes every ``unseen:*``);
     never trained on. '' disables validation."""
-    val_every: int = 1000
+    val_every: int = 5000
     """Env transitions between validations (and best-policy saves)."""
-    val_yaws: list[float] = field(default_factory=lambda: [0.0, 30.0])
-    """Yaws (degrees) of the validation episodes, one episode per object and yaw."""
+    val_yaws: list[float] = field(default_factory=lambda: [-45.0, -15.0, 15.0, 45.0])
+    """Yaws (degrees) of the validation episodes, one episode per object and yaw: the 19
+    ``unseen:pybullet`` objects of paper_embedded x 4 yaws are 76 episodes. Passive runs on
+    the same episodes once, and the best policy is the one with most paired wins minus
+    losses against it."""
     train_yaw_range_deg: float = 45.0
     """Training episodes draw the object's yaw in +-this (augmentation; eval keeps the env's)."""
     warm_start: str = "none"
@@ -110,17 +115,28 @@ class TrainConfig:
     self_buffer: int = 50000
     """Capacity of the self-exploration FIFO buffer."""
     pre_buffer: int = 5000
-    """Capacity of the fixed pre-collected buffer."""
-    utd: float = 0.5
-    """SAC updates per collected transition, applied per episode: after each training episode
-    of T transitions the learner makes max(1, round(utd * T)) updates (so at least one per
-    episode; with 1-2-step episodes 0.5 gives about one)."""
+    """Capacity of the fixed pre-collected buffer (the paper: 5,000)."""
+    pre_noise: float = 0.3
+    """Spread of the converged air-only actor while it fills the pre-collected buffer, as a
+    share of its own sigma (0: its mean action; 1: its training noise)."""
+    pre_share: float = -1.0
+    """Share of each stage-2 batch drawn from the pre-collected buffer; negative: in
+    proportion to the two capacities (the paper: 5,000 / 55,000, 1 in 11)."""
+    utd: float = 1.0
+    """SAC updates per collected transition, a real ratio: each episode adds utd x T to a
+    running credit and the learner makes the whole updates it holds (0.5 over 1-step
+    episodes is one update every other episode)."""
     learning_starts: int = 256
     """Transitions in the buffers before updates begin."""
     log_share: float = 0.02
     """Share of training episodes written to MCAP (run folder mcap/)."""
     checkpoint_s: float = 180.0
     """Seconds between full checkpoints."""
+    checkpoint_dir: str = ""
+    """Folder of the full checkpoint (buffers, optimisers); '' is ``<out>/checkpoint`` (ignored
+    by git). A run longer than one sitting points it outside the repository, at the cache
+    folder (e.g. ~/.cache/curate/runs/NAME), which a fresh clone on the same machine finds
+    again; --resume reads it from there."""
     final_eval: bool = True
     """Evaluate the best policy on the test split at the end."""
     tensorboard: bool = True
@@ -138,16 +154,27 @@ class Progress:
     stage_done: dict[str, bool] = field(default_factory=lambda: {s: False for s in STAGE_ORDER})
     episodes: int = 0
     updates: int = 0
+    update_credit: float = 0.0
+    """The fraction of an update the UTD ratio has earned but not spent."""
+    pre_collected: int = 0
+    """Transitions the converged air-only actor put in the pre-collected buffer."""
     version: int = 0
     warm_started: bool = False
     elapsed_s: float = 0.0
     best_val: float = -1.0
     best_val_return: float = -1e18
+    best_val_margin: int | None = None
+    """Paired wins minus losses against passive of the kept policy."""
     passive_val: float | None = None
+    passive_val_success: list[bool] | None = None
+    """Passive's success on each validation episode, in episode order (the pairing)."""
     first_beat_passive_s: float | None = None
     history: list[dict[str, Any]] = field(default_factory=list)
     sampler_rng: dict[str, Any] | None = None
     task_rng: dict[str, Any] | None = None
+    stretches: list[dict[str, Any]] = field(default_factory=list)
+    """One record per stretch of the run (from a start or resume to the next stop): when and
+    how it started, its transitions, updates and wall time (the model card adds them up)."""
 
 
 class Trainer:
@@ -169,6 +196,7 @@ class Trainer:
         self.backend()  # a bad --backend fails here, before any work
         self.ablation = get_ablation(cfg.ablation)
         self.out = Path(cfg.out)
+        self.ckpt_dir = Path(cfg.checkpoint_dir).expanduser() if cfg.checkpoint_dir else self.out / "checkpoint"
         self.manifest_path = Path(cfg.manifest).resolve()
         if not self.manifest_path.is_file():
             raise CurateError(f"{self.manifest_path}: no such manifest")
@@ -187,6 +215,9 @@ class Trainer:
         self.sac = SAC(self.layout, self.sac_cfg, self.layout.input_mask(self.ablation.drop), encoder, points)
         self.self_buf = ReplayBuffer(cfg.self_buffer, self.layout)
         self.pre_buf = ReplayBuffer(cfg.pre_buffer, self.layout)
+        self.pre_fifo = ReplayBuffer(cfg.self_buffer, self.layout)
+        """The air-only stage's own experience (it learns from it; the pre-collected buffer
+        holds what its converged actor then collects)."""
         self.sampler = MixedSampler([self.self_buf, self.pre_buf], self.table, self.layout,
                                     derive_seed(cfg.seed, "sampler"))
         self.task_rng = np.random.default_rng(derive_seed(cfg.seed, "tasks"))
@@ -287,12 +318,20 @@ class Trainer:
         return out
 
     def budgets(self) -> dict[str, int]:
+        """Transitions per stage. With ``--stage all`` a finished stage keeps the steps it ran,
+        so raising ``--steps`` on a finished run extends the last stage (2) only."""
         st = self.stages()
         if self.cfg.stage != "all":
             return {st[0]: self.cfg.steps}
         fr = dict(zip(STAGE_ORDER, self.cfg.stage_fractions))
         total = sum(fr[s] for s in st)
-        return {s: int(round(self.cfg.steps * fr[s] / total)) for s in st}
+        out = {s: int(round(self.cfg.steps * fr[s] / total)) for s in st}
+        p = self.progress
+        for s in st[:-1]:
+            if p.stage_done[s]:
+                out[s] = p.stage_steps[s]
+        out[st[-1]] = max(self.cfg.steps - sum(out[s] for s in st[:-1]), p.stage_steps[st[-1]])
+        return out
 
     def mode_for(self, stage: str) -> str:
         return self.ablation.mode or STAGE_MODE[stage]
@@ -302,10 +341,12 @@ class Trainer:
         from curate.rl.rollout import RolloutPool, WorkerSpec, publish_weights
 
         self.out.mkdir(parents=True, exist_ok=True)
+        how = "start"
         if self.cfg.resume:
-            ck.load(self)
+            how = ck.load(self)
         elif (self.out / "progress.json").exists():
             raise CurateError(f"{self.out}: a run is already there; pass --resume to go on, or choose another --out")
+        self.begin_stretch(how)
         ck.write_json(self.out / "config.json", self.config_record())
         if self.cfg.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -321,8 +362,10 @@ class Trainer:
         self.pool = RolloutPool(spec, self.cfg.workers, self.worker_seeds(), self.backend())
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
-            if self.progress.passive_val is None and self.val_ids:
-                self.progress.passive_val = self.validate(policy="passive")["S"]
+            if self.progress.passive_val_success is None and self.val_ids:
+                v = self.validate(policy="passive")
+                self.progress.passive_val = v["S"]
+                self.progress.passive_val_success = v["success"]
             budgets = self.budgets()
             for stage in self.stages():
                 # A finished stage reopens when a resume asks for more steps than it ran.
@@ -359,11 +402,13 @@ class Trainer:
             self.warm_start()
         if stage == "pre" and p.stage_steps["pre"] == 0:
             ck.save_snapshot(self, "stage1")
-        if stage == "2" and p.stage_steps["2"] == 0 and (self.out / "snapshot-stage1.safetensors").is_file():
-            ck.load_snapshot(self, "stage1")
-        fill = self.pre_buf if stage == "pre" else self.self_buf
-        learn = [self.pre_buf] if stage == "pre" else [self.self_buf, self.pre_buf]
-        self.sampler.buffers = learn
+        if stage == "2":
+            self.ensure_pre_buffer()
+        fill = self.pre_fifo if stage == "pre" else self.self_buf
+        self.sampler.buffers = [self.pre_fifo] if stage == "pre" else [self.self_buf, self.pre_buf]
+        self.sampler.shares = None
+        if stage == "2" and self.cfg.pre_share >= 0:
+            self.sampler.shares = [1.0 - self.cfg.pre_share, self.cfg.pre_share]
         bar = tqdm(total=budget, initial=min(p.stage_steps[stage], budget), desc=f"stage {stage}",
                    unit="step", disable=not self.cfg.progress, dynamic_ncols=True)
         next_val = (p.stage_steps[stage] // self.cfg.val_every + 1) * self.cfg.val_every
@@ -386,8 +431,74 @@ class Trainer:
             self.drain(stage, fill)
         finally:
             bar.close()
+        if stage == "pre":
+            self.finish_pre_stage()
         p.stage_done[stage] = True
         ck.save(self)
+
+    # -- the pre-collected buffer ------------------------------------------------------------
+    def finish_pre_stage(self) -> None:
+        """The air-only actor has converged: keep it (``pre_actor.safetensors``, committed),
+        fill the pre-collected buffer with its low-noise experience, and go back to the
+        stage-1 networks, which stage 2 starts from."""
+        from curate.rl import checkpoint as ck
+
+        ck.save_actor(self, self.out / "pre_actor.safetensors")
+        self.collect_pre()
+        ck.load_snapshot(self, "stage1")
+        self.publish()
+
+    def collect_pre(self) -> None:
+        """``pre_buffer`` transitions of the current (air-only) actor, mode ``chi1_1``, with its
+        spread scaled by ``pre_noise``, into the fixed pre-collected buffer."""
+        from tqdm import tqdm
+
+        from curate.rl.rollout import Task
+
+        self.publish()
+        buf = self.pre_buf
+        bar = tqdm(total=buf.capacity, initial=len(buf), desc="pre-collect", unit="step",
+                   disable=not self.cfg.progress, dynamic_ncols=True)
+        k = 0
+        try:
+            while len(buf) < buf.capacity:
+                while self.pool.in_flight < max(2, 2 * self.cfg.workers):
+                    self.pool.submit(Task(episode=-200000 - k, stage="pre-collect",
+                                          object_id=self.train_ids[int(self.task_rng.integers(len(self.train_ids)))],
+                                          seed=derive_seed(self.cfg.seed, "pre-collect", str(k)),
+                                          mode=self.mode_for("pre"), version=self.progress.version,
+                                          noise=self.cfg.pre_noise))
+                    k += 1
+                out = self.pool.get()
+                bar.update(self.add_episode(out, "pre-collect", buf, demo=True))
+            while self.pool.in_flight:
+                self.pool.get()  # past the capacity: not stored
+        finally:
+            bar.close()
+        self.progress.pre_collected = len(buf)
+
+    def ensure_pre_buffer(self) -> None:
+        """Before stage 2: a resume from the committed files alone has lost the pre-collected
+        buffer; collect it again with the committed air-only actor, or say why not."""
+        from curate.rl import checkpoint as ck
+
+        p = self.progress
+        if not (self.ablation.pre and self.ablation.mode is None) or len(self.pre_buf) > 0:
+            return
+        if not p.stage_done["pre"]:
+            return
+        path = self.out / "pre_actor.safetensors"
+        if not path.is_file():
+            raise CurateError(f"{self.out}: the pre-collected buffer is gone and so is the air-only actor "
+                              f"({path.name}) that would collect it again; stage 2 would silently become the "
+                              "'without pre' ablation. Run --stage pre again, or --ablation no_pre")
+        log.warning("the pre-collected buffer was lost with the full checkpoint: collecting it again "
+                    "with %s", path.name)
+        keep = ck.actor_state(self)
+        ck.load_actor(self, path)
+        self.collect_pre()
+        ck.restore_actor(self, keep)
+        self.publish()
 
     def warm_start_on(self) -> bool:
         if self.ablation.warm_start is not None:
@@ -445,7 +556,11 @@ class Trainer:
         if len(self.self_buf) + len(self.pre_buf) < self.cfg.learning_starts:
             return
         p = self.progress
-        n = max(1, int(round(self.cfg.utd * new_transitions)))
+        p.update_credit += self.cfg.utd * new_transitions
+        n = int(p.update_credit)
+        p.update_credit -= n
+        if n == 0:
+            return
         stats: dict[str, float] = {}
         for _ in range(n):
             stats = self.sac.update(self.sampler.sample(self.sac_cfg.batch_size))
@@ -467,8 +582,11 @@ class Trainer:
         s = 100.0 * np.mean([x["success"] for x in r]) if r else 0.0
         ret = np.mean([x["return"] for x in r]) if r else 0.0
         gwl = 100.0 * np.mean([x["mode"] == "GwL" for x in r]) if r else 0.0
+        p = self.progress
+        steps = sum(p.stage_steps.values())
         return {"S": f"{s:.0f}%", "ret": f"{ret:.0f}", "GwL": f"{gwl:.0f}%", "alpha": f"{self.sac.alpha:.3g}",
-                "val": f"{self.progress.best_val:.0f}%"}
+                "upd": f"{p.updates}", "utd": f"{p.updates / max(1, steps):.2f}",
+                "val": f"{p.best_val:.0f}%"}
 
     # -- warm start ------------------------------------------------------------------------
     def warm_start(self) -> None:
@@ -550,11 +668,12 @@ class Trainer:
     # -- validation ------------------------------------------------------------------------
     def validate(self, policy: str = "sac-mean") -> dict[str, Any]:
         """One episode per validation object and yaw, with the deterministic actor (or a
-        scripted policy); returns ``{"S", "return", "n"}``."""
+        baseline); returns ``{"S", "return", "n", "success"}``, ``success`` per episode in
+        episode order (object, then yaw), which pairs two validations."""
         from curate.rl.rollout import Task
 
         if not self.val_ids:
-            return {"S": 0.0, "return": 0.0, "n": 0}
+            return {"S": 0.0, "return": 0.0, "n": 0, "success": []}
         k = 0
         for oid in self.val_ids:
             for yaw in self.cfg.val_yaws:
@@ -563,9 +682,11 @@ class Trainer:
                                       mode=self.ablation.mode or "gwl", policy=policy,
                                       version=self.progress.version, yaw=yaw))
                 k += 1
-        res = [self.pool.get().result for _ in range(k)]
+        outs = sorted((self.pool.get() for _ in range(k)), key=lambda o: -o.task.episode)
+        res = [o.result for o in outs]
         return {"S": 100.0 * float(np.mean([r["success"] for r in res])),
-                "return": float(np.mean([r["return"] for r in res])), "n": k}
+                "return": float(np.mean([r["return"] for r in res])), "n": k,
+                "success": [bool(r["success"]) for r in res]}
 
     def validate_and_keep(self) -> None:
         """Validate; keep the actor as policy.safetensors when it is the best so far."""
@@ -577,17 +698,23 @@ class Trainer:
         v = self.validate()
         p = self.progress
         now = self.elapsed()
+        wins, losses = paired_counts(v["success"], p.passive_val_success)
         entry = {"steps": sum(p.stage_steps.values()), "episodes": p.episodes, "updates": p.updates,
                  "elapsed_s": round(now, 1), "val_S": v["S"], "val_return": v["return"],
+                 "val_n": v["n"], "wins": wins, "losses": losses,
                  "passive_val_S": p.passive_val, "train_S_recent": self.postfix()["S"]}
         p.history.append(entry)
         if self.tb is not None:
             self.tb.add_scalar("val/success", v["S"], entry["steps"])
             self.tb.add_scalar("val/return", v["return"], entry["steps"])
-        if p.passive_val is not None and v["S"] > p.passive_val and p.first_beat_passive_s is None:
+            self.tb.add_scalar("val/wins_minus_losses", wins - losses, entry["steps"])
+        if p.passive_val_success is not None and wins > losses and p.first_beat_passive_s is None:
             p.first_beat_passive_s = now
-        if (v["S"], v["return"]) > (p.best_val, p.best_val_return):
-            p.best_val, p.best_val_return = v["S"], v["return"]
+        # Selection by the paired margin over passive on the same episodes, then S, then return.
+        key = (wins - losses, v["S"], v["return"])
+        best = (p.best_val_margin if p.best_val_margin is not None else -10**9, p.best_val, p.best_val_return)
+        if key > best:
+            p.best_val_margin, p.best_val, p.best_val_return = wins - losses, v["S"], v["return"]
             ck.save_policy(self)
         elif not (self.out / "policy.safetensors").is_file():
             ck.save_policy(self)
@@ -595,6 +722,33 @@ class Trainer:
 
     def elapsed(self) -> float:
         return self.progress.elapsed_s + (time.monotonic() - self._t0)
+
+    def begin_stretch(self, how: str) -> None:
+        """Open this stretch's record: how it began and, for a resume from the committed files
+        alone, what that lost."""
+        import datetime
+
+        p = self.progress
+        lost = []
+        if how == "committed":
+            lost = ["the self-exploration buffer (refilled by rollouts)",
+                    "the pre-collected buffer (collected again before stage 2)",
+                    "Adam's moments and the target critics' lag (targets restart from the critics)"]
+        self._stretch_start = (sum(p.stage_steps.values()), p.updates, p.episodes)
+        self._stretch_t0 = time.monotonic()
+        p.stretches.append({"began": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                            "from": how, "lost": lost, "transitions": 0, "updates": 0, "episodes": 0,
+                            "wall_s": 0.0, "start_transitions": self._stretch_start[0]})
+
+    def update_stretch(self) -> None:
+        """Bring the open stretch's counts up to now (each checkpoint calls it)."""
+        p = self.progress
+        if not p.stretches or not hasattr(self, "_stretch_start"):
+            return
+        t0, u0, e0 = self._stretch_start
+        p.stretches[-1].update(transitions=sum(p.stage_steps.values()) - t0, updates=p.updates - u0,
+                               episodes=p.episodes - e0,
+                               wall_s=round(time.monotonic() - self._stretch_t0, 1))
 
     def final_eval(self) -> dict[str, Any]:
         from curate.eval import evaluate
@@ -606,6 +760,16 @@ class Trainer:
         write_table(table, self.out / "eval-test.json")
         print(to_text(table))
         return table
+
+
+def paired_counts(a: list[bool], b: list[bool] | None) -> tuple[int, int]:
+    """Episodes where ``a`` held and ``b`` did not (wins), and the reverse (losses); (0, 0)
+    without a ``b`` of the same episodes."""
+    if not b or len(a) != len(b):
+        return 0, 0
+    wins = sum(1 for x, y in zip(a, b) if x and not y)
+    losses = sum(1 for x, y in zip(a, b) if y and not x)
+    return wins, losses
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:

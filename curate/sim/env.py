@@ -36,6 +36,10 @@ from curate.sim.features import BASE_SIZE, per_pin_size, pin_features, to_frame
 from curate.sim.gripper import GripperSpec
 
 STAGES = ("ground", "air", "done")
+EXIT_CHECK_EVERY = 6
+"""Physics steps between early-exit checks (40 Hz at 240 Hz)."""
+EXIT_MARGIN_M = 0.01
+"""Clearance the early exit wants between the gripper and the object's reach."""
 MUJOCO_HZ = 480
 """MuJoCo's physics rate for both grippers (measured, docs/sim2sim.md)."""
 MODES = ("gwl", "gtl", "chi1_0", "chi1_1")
@@ -112,6 +116,11 @@ class EnvConfig:
     """MuJoCo only: frictional-to-normal impedance ratio (docs/sim2sim.md)."""
     mujoco_condim: int = 3
     """MuJoCo only: object contact dimensions, 3 (sliding), 4 (+ torsional) or 6 (+ rolling)."""
+    early_exit: bool = True
+    """Stop simulating the lift and hold once the episode is a certain failure: the object is
+    out of the gripper's reach for good (docs/physics.md, "Early exit"). The outcome, Q1, the
+    times, the penetration and the pins' final extensions reported are those of the full
+    lift. False simulates every step (the exact mode). PyBullet only; MuJoCo runs exact."""
 
     def validate(self) -> None:
         if self.grid not in (3, 4, 5):
@@ -333,6 +342,7 @@ class PinPressionEnv(gymnasium.Env):
         self._t_lift = 0.0
         self._lifted = False
         self._success = False
+        self._exit_extensions: np.ndarray | None = None
         self._yaw = yaw
         self._advance(int(round(self.config.settle_s * self.config.physics_hz)), lifting=False)
         self._start_com_z = float(self._engine.object_com()[2])
@@ -359,6 +369,7 @@ class PinPressionEnv(gymnasium.Env):
         last = self._step_i + 1 >= cfg.max_steps
         before = self._engine.slot_extensions()
         terminal = False
+        applied = self._applied_action(a, slot_targets, chi1, chi2, last)
         if self._stage == "ground":
             self._set_targets(slot_targets)
             self._advance(self._substeps, lifting=False)
@@ -381,7 +392,8 @@ class PinPressionEnv(gymnasium.Env):
             self._finish()
             g = 1.0 if self._success else -1.0
             r_grasp = 2000.0 * g + 1000.0 * self._q1 - 250.0 * self._t_grasp - 50.0 * self._t_lift
-        moved = float(np.abs(self._engine.slot_extensions() - before).sum())
+        after = self._exit_extensions if self._exit_extensions is not None else self._engine.slot_extensions()
+        moved = float(np.abs(after - before).sum())
         # Pin movement in centimetres, plus 10 per step taken (docs/observation.md).
         r_effici = -100.0 * moved - 10.0
         info = {
@@ -390,6 +402,7 @@ class PinPressionEnv(gymnasium.Env):
             "r_effici": r_effici, "mode": self._mode, "lifted": self._lifted,
             "success": self._success, "Q1": self._q1, "T_grasp": self._t_grasp,
             "T_lift": self._t_lift, "penetration_m": self._penetration, "pin_movement_m": moved,
+            "applied_action": applied, "early_exit": self._exit_extensions is not None,
         }
         return self._observe(), float(r_grasp + r_effici), terminal, False, info
 
@@ -400,6 +413,27 @@ class PinPressionEnv(gymnasium.Env):
             self._loaded = False
 
     # -- episode internals -------------------------------------------------------------------
+    def _applied_action(self, a: np.ndarray, slot_targets: np.ndarray, chi1: bool, chi2: bool,
+                        last: bool) -> np.ndarray:
+        """The action as the ``gwl`` dynamics read what this step did, (n_pins + 2,) float32.
+
+        Pins are the clipped targets. A chi whose decision the mode overrode is written as the
+        decision (1.0 fires, 0.0 does not), so a replayed transition means the same thing in
+        every mode: ``chi1_0`` drops chi1, ``chi1_1`` forces it at step 0, and in ``gtl`` a
+        ground-stage chi1 ends the episode, which under ``gwl`` is chi1 and chi2 together.
+        A chi the mode left alone keeps its raw value (the critic learns from it)."""
+        n = self.n_pins
+        out = np.concatenate([slot_targets, a[n:n + 2]]).astype(np.float32)
+        thr = self.config.chi_threshold
+        raw1, raw2 = bool(a[n] > thr), bool(a[n + 1] > thr)
+        if chi1 != raw1:
+            out[n] = 1.0 if chi1 else 0.0
+        if self._stage == "ground" and self.config.mode == "gtl" and chi1 and not chi2 and not last:
+            out[n + 1] = 1.0
+        elif chi2 != raw2:
+            out[n + 1] = 1.0 if chi2 else 0.0
+        return out
+
     @staticmethod
     def _dataset(entry: dict[str, Any]) -> str:
         src = entry.get("source") or {}
@@ -415,12 +449,18 @@ class PinPressionEnv(gymnasium.Env):
             self._targets = np.array([slot_targets[e.signs > 0].mean(), slot_targets[e.signs < 0].mean()])
         e.set_drive_targets(self._targets)
 
-    def _advance(self, n: int, lifting: bool) -> None:
-        """Run ``n`` physics steps; when ``lifting``, raise the lift target at lift_speed."""
+    def _advance(self, n: int, lifting: bool, watch_until: int = 0) -> int:
+        """Run ``n`` physics steps; when ``lifting``, raise the lift target at lift_speed.
+
+        ``watch_until`` > 0: every ``EXIT_CHECK_EVERY`` steps up to that many, stop early when
+        the object is out of the gripper's reach for good (:meth:`_out_of_reach`). Returns the
+        steps run."""
         e = self._engine
         top = self.config.lift_height_m
         rise = self.config.lift_speed_mps * self._dt
-        for _ in range(n):
+        for i in range(n):
+            if i < watch_until and i % EXIT_CHECK_EVERY == 0 and self._out_of_reach():
+                return i
             if lifting and self._lift_target < top:
                 self._lift_target = min(top, self._lift_target + rise)
                 e.set_lift_target(self._lift_target)
@@ -432,6 +472,38 @@ class PinPressionEnv(gymnasium.Env):
             pen = e.deepest_penetration()
             if pen > self._penetration:
                 self._penetration = pen
+        return n
+
+    def _out_of_reach(self) -> bool:
+        """The object touches nothing of the gripper and cannot reach it again: the gripper
+        only rises or holds from here, and the object's reach bound (the engine's
+        ``reach_gap``) is below the gripper's lowest point by EXIT_MARGIN_M. Then the grasp
+        has failed whatever the rest of the lift does."""
+        e = self._engine
+        return not e.touching() and e.reach_gap() > EXIT_MARGIN_M
+
+    def _free_travel_s(self) -> float:
+        """Time a free drive takes to cross its whole travel at the speed cap, plus 0.1 s."""
+        return self.gripper_spec.travel_m / self.gripper_spec.pin_velocity_mps + 0.1
+
+    def _skip(self, lift_steps: int, hold_steps: int) -> None:
+        """After an early exit: the clock, the lift target and T_lift as the remaining steps
+        would have left them (the same float operations, without the physics), and the final
+        pin extensions as the full run ends them: free drives at their targets."""
+        top = self.config.lift_height_m
+        rise = self.config.lift_speed_mps * self._dt
+        for _ in range(lift_steps):
+            if self._lift_target < top:
+                self._lift_target = min(top, self._lift_target + rise)
+                self._t_lift += self._dt
+            self._t += self._dt
+        for _ in range(hold_steps):
+            self._t += self._dt
+        signs = self._engine.signs
+        if self.gripper_spec.kind == "pin":
+            self._exit_extensions = self._targets.copy()
+        else:
+            self._exit_extensions = np.where(signs > 0, self._targets[0], self._targets[1])
 
     def _begin_lift(self) -> None:
         """Record the grasp at the moment the lift starts: its generalized Q1."""
@@ -457,9 +529,21 @@ class PinPressionEnv(gymnasium.Env):
         """Complete the lift with the pins held, hold still, and judge success."""
         cfg = self.config
         steps_left = int(np.ceil((cfg.lift_height_m - self._lift_target) / (cfg.lift_speed_mps * self._dt) - 1e-9))
+        hold = int(round(cfg.hold_s * cfg.physics_hz))
+        # The pins must have time to reach their targets after an exit, so that the final
+        # extensions reported (the targets) are the ones the full run ends with.
+        last_check = steps_left + hold - int(np.ceil(self._free_travel_s() * cfg.physics_hz))
+        watch = cfg.early_exit and hasattr(self._engine, "reach_gap") and last_check > 0
+        done = 0
         if steps_left > 0:
-            self._advance(steps_left, lifting=True)
-        self._advance(int(round(cfg.hold_s * cfg.physics_hz)), lifting=False)
+            done = self._advance(steps_left, lifting=True, watch_until=last_check if watch else 0)
+        if done == steps_left:
+            done += self._advance(hold, lifting=False, watch_until=last_check - done if watch else 0)
+        if done < steps_left + hold:
+            self._skip(steps_left - min(done, steps_left), hold - max(0, done - steps_left))
+            self._success = False
+            self._stage = "done"
+            return
         rose = float(self._engine.object_com()[2]) - self._start_com_z
         self._success = bool(
             rose >= cfg.lift_height_m - cfg.success_drop_m

@@ -335,3 +335,39 @@ def object_gripper_touching(scene: Scene) -> bool:
     import pybullet as p
 
     return bool(p.getContactPoints(bodyA=scene.obj, bodyB=scene.gripper, physicsClientId=scene.client))
+
+
+def reach_gap(scene: Scene) -> float:
+    """How far the gripper's lowest point is above the highest point the object could still
+    reach, metres (negative: it could reach the gripper).
+
+    The object lies inside its axis-aligned box, so no point of it is farther from its centre
+    of mass than the box's farthest corner, ``r``, in any future orientation. With only gravity,
+    the ground and friction acting on it, its centre of mass rises at most its kinetic energy
+    (translation and rotation, the rotation bounded by the largest principal inertia) over
+    ``m g``. So no point of it can rise above ``z_com + r + E / (m g)``. Boxes come from
+    ``getAABB``, which pads by the contact threshold: the object's is larger and the
+    gripper's lower than the true geometry, both on the safe side. An articulated object
+    (links) gets -inf: the bound does not hold for it.
+    """
+    import pybullet as p
+
+    c = scene.client
+    if p.getNumJoints(scene.obj, physicsClientId=c) > 0:
+        return -math.inf
+    lo, hi = (np.asarray(x, dtype=np.float64) for x in p.getAABB(scene.obj, -1, physicsClientId=c))
+    com = np.asarray(p.getBasePositionAndOrientation(scene.obj, physicsClientId=c)[0], dtype=np.float64)
+    r = float(np.linalg.norm(np.maximum(np.abs(hi - com), np.abs(lo - com))))
+    v, w = (np.asarray(x, dtype=np.float64) for x in p.getBaseVelocity(scene.obj, physicsClientId=c))
+    info = p.getDynamicsInfo(scene.obj, -1, physicsClientId=c)
+    m, inertia = float(info[0]), max(float(x) for x in info[2])
+    if m <= 0:
+        return -math.inf
+    energy = 0.5 * m * float(v @ v) + 0.5 * inertia * float(w @ w)
+    reach = float(com[2]) + r + energy / (m * 9.81)
+    # Links 0.. are the palm (fingers) and the pins or jaws; the fixed mount (-1) has no
+    # collision shape, and its box would pin the bottom at the start height.
+    bottom = min(p.getAABB(scene.gripper, link, physicsClientId=c)[0][2]
+                 for link in range(p.getNumJoints(scene.gripper, physicsClientId=c)))
+    return float(bottom) - reach
+

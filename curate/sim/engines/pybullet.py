@@ -78,6 +78,10 @@ class PyBulletEngine:
     def touching(self) -> bool:
         return sc.object_gripper_touching(self.scene)
 
+    def reach_gap(self) -> float:
+        """The gripper's lowest point above the highest the object can still reach (m)."""
+        return sc.reach_gap(self.scene)
+
     def close(self) -> None:
         if self.client is not None:
             sc.disconnect(self.client)
