@@ -53,7 +53,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: set[str
         default = f.default if f.default is not dataclasses.MISSING else (
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
         )
-        help_text = docs.get(f.name, "")
+        # argparse formats help with %: a docstring's "5%" must reach it as "5%%".
+        help_text = docs.get(f.name, "").replace("%", "%%")
         if default is not None and default != "" and tp is not bool:
             help_text += f" (default: {default})"
         if tp is bool:

@@ -189,7 +189,7 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path):
            "--steps", "60", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
            "--no-progress", "--learning-starts", "8", "--batch-size", "8", "--hidden", "32",
            "--checkpoint-s", "0", "--split", "all", "--no-tensorboard", "--log-share", "0",
-           "--pre-buffer", "20"]
+           "--pre-buffer", "20", "--checkpoint-dir", str(tmp_path / "cache" / "killed")]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 300
@@ -208,7 +208,8 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed_at = json.loads(progress.read_text())
-    assert (out / "checkpoint" / "LATEST").is_file()
+    # The full checkpoint lives outside the run folder, where --checkpoint-dir put it.
+    assert (tmp_path / "cache" / "killed" / "LATEST").is_file() and not (out / "checkpoint").exists()
     # Without --resume the folder is refused, never overwritten.
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
     assert r.returncode == 2 and "--resume" in r.stderr
@@ -218,7 +219,9 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path):
     assert done["episodes"] > killed_at["episodes"]
     assert sum(done["stage_steps"].values()) >= 60
     assert all(done["stage_done"].values())
+    assert [st["from"] for st in done["stretches"]] == ["start", "full"]   # resumed from the cache
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    rows = [r for r in rows if r["stage"] != "pre-collect"]
     assert [r["episode"] for r in rows][: killed_at["episodes"]] == list(range(killed_at["episodes"]))
 
 

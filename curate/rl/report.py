@@ -26,9 +26,15 @@ from curate.errors import CurateError
 
 def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str], baselines: list[str],
                   episodes_per_object: int = 1, yaw_range_deg: float = 0.0, workers: int = 2, seed: int = 0,
-                  log_policy: bool = True, progress: bool = True) -> dict[str, Any]:
+                  log_policy: bool = True, progress: bool = True,
+                  baseline_tables: str | Path | None = None) -> dict[str, Any]:
     """Evaluate the policy and the baselines on each split; write eval.json, eval.md and the
-    per-run tables into the policy folder. Returns the eval.json document."""
+    per-run tables into the policy folder. Returns the eval.json document.
+
+    ``baseline_tables``: a folder of baseline tables as ``bench/baselines_table.py`` writes
+    them (``<baseline>/<split>.json``); a baseline whose table is there with the same episodes
+    per object, yaw range and seed is read from it instead of run again (the same episodes:
+    the pairing checks their objects and seeds)."""
     from curate.baselines import get_policy
     from curate.compare import compare_tables
     from curate.eval import evaluate, run_name
@@ -55,8 +61,11 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
             log_dir = None
             if log_policy and name == str(pdir):
                 log_dir = Path("logs") / run_name(label, split, seed, Path(manifest).name.split(".")[0])
-            table, _ = evaluate(manifest, split, name, config=cfg, episodes_per_object=episodes_per_object,
-                                workers=workers, seed=seed, log_dir=log_dir, progress=progress)
+            table = _stored_baseline(baseline_tables, name, split, episodes_per_object, yaw_range_deg, seed) \
+                if name != str(pdir) else None
+            if table is None:
+                table, _ = evaluate(manifest, split, name, config=cfg, episodes_per_object=episodes_per_object,
+                                    workers=workers, seed=seed, log_dir=log_dir, progress=progress)
             path = out_dir / f"{split.replace(':', '-')}-{label}.json"
             write_table(table, path)
             paths[label] = path
@@ -71,6 +80,38 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
     (pdir / "eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
     (pdir / "eval.md").write_text(to_markdown(doc))
     return doc
+
+
+def _stored_baseline(folder: str | Path | None, name: str, split: str, episodes_per_object: int,
+                     yaw_range_deg: float, seed: int) -> dict[str, Any] | None:
+    """A baseline's stored table with these settings, or None."""
+    from curate.eval import safe_name
+
+    if folder is None:
+        return None
+    path = Path(folder) / safe_name(name) / f"{safe_name(split)}.json"
+    if not path.is_file():
+        return None
+    table = json.loads(path.read_text())
+    want = {"episodes_per_object": episodes_per_object, "yaw_range_deg": yaw_range_deg, "seed": seed}
+    return table if table.get("bench_settings") == want else None
+
+
+def stretch_table(progress: dict[str, Any]) -> str:
+    """The training budget of a run, stretch by stretch and in total, as a Markdown table
+    (from ``progress.json``'s ``stretches``)."""
+    rows = ["| stretch | began (UTC) | from | transitions | updates | episodes | wall | lost on resume |",
+            "|---|---|---|---|---|---|---|---|"]
+    tot = {"transitions": 0, "updates": 0, "episodes": 0, "wall_s": 0.0}
+    for i, st in enumerate(progress.get("stretches") or [], 1):
+        for k in tot:
+            tot[k] += st.get(k, 0)
+        rows.append(f"| {i} | {st.get('began', '')} | {st.get('from', '')} | {st.get('transitions', 0):,} | "
+                    f"{st.get('updates', 0):,} | {st.get('episodes', 0):,} | {st.get('wall_s', 0.0) / 3600:.2f} h | "
+                    f"{'; '.join(st.get('lost') or []) or 'nothing'} |")
+    rows.append(f"| total | | | {tot['transitions']:,} | {tot['updates']:,} | {tot['episodes']:,} | "
+                f"{tot['wall_s'] / 3600:.2f} h | |")
+    return "\n".join(rows) + "\n"
 
 
 def _pct(v: Any) -> str:
@@ -105,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m curate.rl.report", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", required=True)
-    ap.add_argument("--manifest", required=True)
+    ap.add_argument("--manifest", default=None, help="built manifest (needed unless --stretches)")
     ap.add_argument("--splits", nargs="+", default=["test", "tag:chal-h", "tag:chal-t"])
     ap.add_argument("--baselines", nargs="+", default=["passive", "wsg50", "random"])
     ap.add_argument("--episodes-per-object", type=int, default=1)
@@ -113,11 +154,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-log", dest="log", action="store_false", help="no MCAP logs of the policy's episodes")
+    ap.add_argument("--baseline-tables", default=None,
+                    help="folder of stored baseline tables (bench/baselines_table.py --out) to reuse")
+    ap.add_argument("--stretches", action="store_true",
+                    help="only print the run's budget, stretch by stretch (from its progress.json)")
     a = ap.parse_args(argv)
+    if a.stretches:
+        print(stretch_table(json.loads((Path(a.policy) / "progress.json").read_text())), end="")
+        return 0
+    if not a.manifest:
+        ap.error("--manifest is required")
     try:
         doc = policy_report(a.policy, a.manifest, splits=a.splits, baselines=a.baselines,
                             episodes_per_object=a.episodes_per_object, yaw_range_deg=a.yaw_range_deg,
-                            workers=a.workers, seed=a.seed, log_policy=a.log)
+                            workers=a.workers, seed=a.seed, log_policy=a.log, baseline_tables=a.baseline_tables)
     except CurateError as e:
         print(f"report: error: {e}", file=sys.stderr)
         return 2
