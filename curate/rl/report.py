@@ -77,6 +77,8 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
             c = compare_tables(paths[pdir.name], paths[b])
             paired[b] = c["overall"]
         doc["splits"][split] = {"rows": rows, "paired_vs": paired, "env": dataclasses.asdict(EnvConfig(yaw_range_deg=yaw_range_deg))}
+        if split == "tag:chal-h":
+            doc["splits"][split]["height_bands"] = height_bands(manifest, paths)
     (pdir / "eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
     (pdir / "eval.md").write_text(to_markdown(doc))
     return doc
@@ -95,6 +97,33 @@ def _stored_baseline(folder: str | Path | None, name: str, split: str, episodes_
     table = json.loads(path.read_text())
     want = {"episodes_per_object": episodes_per_object, "yaw_range_deg": yaw_range_deg, "seed": seed}
     return table if table.get("bench_settings") == want else None
+
+
+def lowest_tip_centre_m(grid: int = 4) -> float:
+    """Height of the bottom pin row's tip-sphere centres above the ground at the start (9 mm for
+    the default gripper): the tips cannot get under an object lower than this."""
+    from curate.sim.gripper import GripperSpec, pin_layout
+
+    spec = GripperSpec(grid=grid)
+    faces, _ = pin_layout(spec)
+    return float(spec.center_height_m + faces[:, 2].min())
+
+
+def height_bands(manifest: str | Path, tables: dict[str, Path]) -> dict[str, Any]:
+    """S of every row on the objects below and at or above the lowest pin-tip centre (their
+    resting height, ``extents_m[2]``): ``{"limit_m", "below": {row: {n, S}}, "above": ...}``."""
+    from curate.manifest import load_manifest
+
+    low = lowest_tip_centre_m()
+    height = {o["id"]: float(o["extents_m"][2]) for o in load_manifest(Path(manifest)).get("objects") or []}
+    out: dict[str, Any] = {"limit_m": low, "below": {}, "above": {}}
+    for label, path in tables.items():
+        eps = json.loads(Path(path).read_text())["episodes"]
+        for band, keep in (("below", lambda h: h < low), ("above", lambda h: h >= low)):
+            sel = [e for e in eps if keep(height[e["object_id"]])]
+            out[band][label] = {"n": len(sel), "objects": len({e["object_id"] for e in sel}),
+                                "S": 100.0 * sum(e["success"] for e in sel) / len(sel) if sel else None}
+    return out
 
 
 def stretch_table(progress: dict[str, Any]) -> str:
@@ -138,6 +167,16 @@ def to_markdown(doc: dict[str, Any]) -> str:
         for b, c in block["paired_vs"].items():
             lines.append(f"| {b} | {c['wins']} | {c['losses']} | {c['ties']} | {c['diff']:+.1f} | "
                          f"[{c['diff_ci'][0]:+.1f}, {c['diff_ci'][1]:+.1f}] | {c['p_mcnemar']:.3g} |")
+        hb = block.get("height_bands")
+        if hb:
+            mm = 1000 * hb["limit_m"]
+            lines += ["", f"By resting height, against the lowest pin-tip centre ({mm:.1f} mm):", "",
+                      f"| policy | below {mm:.0f} mm: objects | S (%) | {mm:.0f} mm and above: objects | S (%) |",
+                      "|---|---|---|---|---|"]
+            for name in block["rows"]:
+                lo, hi = hb["below"].get(name, {}), hb["above"].get(name, {})
+                lines.append(f"| {name} | {lo.get('objects', 0)} | {_pct(lo.get('S'))} | {hi.get('objects', 0)} | "
+                             f"{_pct(hi.get('S'))} |")
         lines.append("")
     return "\n".join(lines)
 
