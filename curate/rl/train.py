@@ -427,6 +427,9 @@ class Trainer:
                 if time.monotonic() - self._last_ckpt > self.cfg.checkpoint_s:
                     self.drain(stage, fill)
                     ck.save(self)
+                    # Without this every episode after the first interval saved a full
+                    # checkpoint (hundreds of MB of buffers): measured 1.2 s per transition.
+                    self._last_ckpt = time.monotonic()
                 bar.set_postfix(self.postfix(), refresh=False)
             self.drain(stage, fill)
         finally:
@@ -516,9 +519,11 @@ class Trainer:
                     mode=self.mode_for(stage), version=p.version, log=log_it)
 
     def drain(self, stage: str, fill: Any) -> None:
+        """Wait for the episodes in flight and store them (before a validation or a
+        checkpoint); their transitions earn their updates like any others."""
         while self.pool.in_flight:
             out = self.pool.get()
-            self.add_episode(out, stage, fill)
+            self.learn(self.add_episode(out, stage, fill))
 
     def rewards(self, out: Any, stage: str) -> np.ndarray:
         from curate.rl.ablations import GRASP_ONLY, step_rewards
