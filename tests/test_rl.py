@@ -428,3 +428,21 @@ def test_more_steps_on_a_finished_run_extend_stage_2(tiny_run):
     b = tr.budgets()
     assert b["1"] == old["1"] and b["pre"] == old["pre"]      # finished stages keep their steps
     assert b["2"] == old["2"] + 40
+
+
+def test_full_checkpoints_come_once_per_interval(small_manifest: Path, tmp_path: Path, monkeypatch):
+    """After a timed checkpoint the timer restarts: the next episodes do not save again (they
+    once did, every episode, once the first interval had passed)."""
+    from curate.rl import checkpoint as ck
+    from curate.rl.sac import SACConfig
+    from curate.rl.train import Trainer
+
+    saves = []
+    real = ck.save
+    monkeypatch.setattr(ck, "save", lambda tr: (saves.append(sum(tr.progress.stage_steps.values())), real(tr)))
+    tr = Trainer(_tiny_cfg(small_manifest, tmp_path / "ck", stage="1", steps=16, checkpoint_s=3600.0,
+                           tensorboard=False, log_share=0.0), SACConfig(batch_size=4, hidden=32))
+    tr._last_ckpt -= 7200.0          # the first interval is over before the first episode
+    tr.run()
+    assert tr.progress.episodes >= 3
+    assert len(saves) == 3           # the timed one, the stage's end, the run's end
