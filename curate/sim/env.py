@@ -499,11 +499,10 @@ class PinPressionEnv(gymnasium.Env):
             self._t += self._dt
         for _ in range(hold_steps):
             self._t += self._dt
-        signs = self._engine.signs
         if self.gripper_spec.kind == "pin":
             self._exit_extensions = self._targets.copy()
         else:
-            self._exit_extensions = np.where(signs > 0, self._targets[0], self._targets[1])
+            self._exit_extensions = np.where(self._engine.signs > 0, self._targets[0], self._targets[1])
 
     def _begin_lift(self) -> None:
         """Record the grasp at the moment the lift starts: its generalized Q1."""
