@@ -225,6 +225,9 @@ class Trainer:
         self.recent: deque[dict[str, Any]] = deque(maxlen=50)
         self._t0 = time.monotonic()
         self._last_ckpt = time.monotonic()
+        self._stretch_start: tuple[int, int, int] | None = None
+        """Transitions, updates and episodes when this stretch began (begin_stretch)."""
+        self._stretch_t0 = 0.0
         self.tb: Any = None
         self.pool: Any = None
 
@@ -748,7 +751,7 @@ class Trainer:
     def update_stretch(self) -> None:
         """Bring the open stretch's counts up to now (each checkpoint calls it)."""
         p = self.progress
-        if not p.stretches or not hasattr(self, "_stretch_start"):
+        if not p.stretches or self._stretch_start is None:
             return
         t0, u0, e0 = self._stretch_start
         p.stretches[-1].update(transitions=sum(p.stage_steps.values()) - t0, updates=p.updates - u0,
@@ -770,11 +773,12 @@ class Trainer:
 def paired_counts(a: list[bool], b: list[bool] | None) -> tuple[int, int]:
     """Episodes where ``a`` held and ``b`` did not (wins), and the reverse (losses); (0, 0)
     without a ``b`` of the same episodes."""
+    from curate.compare import paired_block
+
     if not b or len(a) != len(b):
         return 0, 0
-    wins = sum(1 for x, y in zip(a, b) if x and not y)
-    losses = sum(1 for x, y in zip(a, b) if y and not x)
-    return wins, losses
+    blk = paired_block(({"success": x}, {"success": y}) for x, y in zip(a, b))
+    return int(blk["wins"]), int(blk["losses"])
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:
