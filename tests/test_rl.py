@@ -446,3 +446,56 @@ def test_full_checkpoints_come_once_per_interval(small_manifest: Path, tmp_path:
     tr.run()
     assert tr.progress.episodes >= 3
     assert len(saves) == 3           # the timed one, the stage's end, the run's end
+
+
+def test_q_filter_keeps_only_demonstrations_the_critic_prefers():
+    from curate.rl.sac import SAC, SACConfig
+
+    lay = ObsLayout()
+    torch.manual_seed(0)
+    sac = SAC(lay, SACConfig(hidden=32, bc_q_filter=True))
+
+    class FirstAction(torch.nn.Module):
+        """Q = (a_0, 0): the critics prefer a larger first action."""
+
+        def forward(self, obs, a):
+            return torch.stack([a[:, 0], torch.zeros_like(a[:, 0])], dim=1)
+
+    sac.q1, sac.q2 = FirstAction(), FirstAction()
+    obs = torch.zeros(3, lay.size)
+    mean = torch.zeros(3, lay.action_size)
+    demo = torch.zeros(3, lay.action_size)
+    demo[:, 0] = torch.tensor([0.5, -0.5, 0.0])
+    assert sac.q_filter(obs, demo, mean).tolist() == [True, False, False]
+
+
+def test_q_filter_drops_the_clone_term_where_the_actor_is_better():
+    from curate.rl.sac import SAC, SACConfig
+
+    lay = ObsLayout()
+    k = lay.compact_size()
+    buf = ReplayBuffer(32, lay)
+    for _ in range(32):
+        buf.add(np.zeros(k), np.full(34, 0.01), np.zeros(2), np.zeros(k), 1.0, 0, demo=True)
+    table = ObjectTable()
+    table.add("x", np.zeros(512))
+    batch = MixedSampler([buf], table, lay, 0).sample(16)
+    for q_filter in (False, True):
+        torch.manual_seed(0)
+        sac = SAC(lay, SACConfig(hidden=32, bc_q_filter=q_filter))
+        # The critics rate every demonstration below the actor's own action.
+        sac.q_filter = lambda obs, d, m: torch.zeros(len(obs), dtype=torch.bool)
+        out = sac.update(batch)
+        assert ("loss/bc" in out) is (not q_filter)
+        if q_filter:
+            assert out["bc/kept_share"] == 0.0
+
+
+def test_demo_strategies_pick_the_warm_start_episodes(small_manifest: Path, tmp_path: Path):
+    from curate.errors import CurateError
+    from curate.rl.train import Trainer
+
+    tr = Trainer(_tiny_cfg(small_manifest, tmp_path / "a", demo_strategies=["press10-2", "all-3"]))
+    assert tr.demo_strategy_names() == ["all-3", "press10-2"]
+    with pytest.raises(CurateError, match="no-such"):
+        Trainer(_tiny_cfg(small_manifest, tmp_path / "b", demo_strategies=["no-such"]))

@@ -45,6 +45,10 @@ class SACConfig:
     and most gwl episodes lift before C (an untuned head fires either chi 74% of steps)."""
     bc_weight: float = 1.0
     """Weight of the behaviour-cloning term on demonstration transitions (0: pure SAC)."""
+    bc_q_filter: bool = False
+    """Apply the behaviour-cloning term only where the critics rate the demonstrated action
+    above the actor's own mean action, min_k Q^k(s, a_demo) > min_k Q^k(s, pi(s)) (the Q-filter
+    of Nair et al. 2018), so the actor may leave a demonstration wherever it has found better."""
     grad_clip: float = 10.0
     """Gradient-norm clip of every network."""
 

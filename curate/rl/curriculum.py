@@ -157,6 +157,17 @@ class CurriculumMixin:
         ck.restore_actor(self, keep)
         self.publish()
 
+    def demo_strategy_names(self) -> list[str]:
+        """The strategies the warm start demonstrates, in :data:`STRATEGIES` order."""
+        from curate.evaluation.scripted import STRATEGIES
+
+        asked = list(self.cfg.demo_strategies)
+        unknown = [n for n in asked if n not in STRATEGIES]
+        if unknown:
+            raise CurateError(f"--demo-strategies: no scripted strategy {', '.join(unknown)} "
+                              f"(there are {', '.join(STRATEGIES)})")
+        return [n for n in STRATEGIES if not asked or n in asked]
+
     def warm_start_on(self) -> bool:
         if self.ablation.warm_start is not None:
             return self.ablation.warm_start
@@ -190,13 +201,12 @@ class CurriculumMixin:
         everything that decides them, so ablation runs share one collection."""
         from tqdm import tqdm
 
-        from curate.evaluation.scripted import STRATEGIES
         from curate.rl import demos
         from curate.rl.rollout import Task
 
         tasks = []
         for oid in self.train_ids:
-            for name in STRATEGIES:
+            for name in self.demo_strategy_names():
                 for yaw_i, yaw in enumerate(self.cfg.demo_yaws):
                     tasks.append(Task(episode=-1 - len(tasks), stage="demo", object_id=oid,
                                       seed=derive_seed(self.cfg.seed, "demo", oid, name, str(yaw_i)),

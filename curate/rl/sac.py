@@ -15,7 +15,8 @@ estimate; the entropy bonus rides on the grasp component once (it is one scalar 
 
 Optional terms, each off by default and named in the config:
 - ``bc_weight``: behaviour cloning of demonstration actions (the scripted warm start): the
-  actor's mean is pulled towards stored actions of transitions flagged as demonstrations.
+  actor's mean is pulled towards stored actions of transitions flagged as demonstrations;
+  with ``bc_q_filter`` only where min_k Q^k(s, a_demo) > min_k Q^k(s, pi(s)).
 - an ``encoder`` (end-to-end mode): the object feature in each observation is replaced by
   ``encoder(points)`` of the transition's object, and the critic loss trains the encoder.
 """
@@ -136,6 +137,11 @@ class SAC(nn.Module):
             actor_loss = (self.alpha * logp - q).mean()
             demo = batch.demo
             if cfg.bc_weight > 0 and bool(demo.any()):
+                n_demo = int(demo.sum())
+                if cfg.bc_q_filter:
+                    demo = demo & self.q_filter(obs_a, action_u, mean_u.detach())
+                    out["bc/kept_share"] = float(demo.sum()) / n_demo
+            if cfg.bc_weight > 0 and bool(demo.any()):
                 bc = (mean_u[demo] - action_u[demo]).pow(2).sum(1).mean()
                 actor_loss = actor_loss + cfg.bc_weight * bc
                 out["loss/bc"] = float(bc.detach())
@@ -163,6 +169,15 @@ class SAC(nn.Module):
                 for p, pt in zip(net.parameters(), tgt.parameters()):
                     pt.lerp_(p, cfg.tau)
         return out
+
+    @torch.no_grad()
+    def q_filter(self, obs: torch.Tensor, demo_u: torch.Tensor, mean_u: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: the pessimistic total return of the demonstrated action ``demo_u`` is
+        above that of the actor's mean action ``mean_u`` (both ``(B, A)`` in the unit range)."""
+        def total(a: torch.Tensor) -> torch.Tensor:
+            return torch.minimum(self.q1(obs, a).sum(1), self.q2(obs, a).sum(1))
+
+        return total(demo_u) > total(mean_u)
 
     def clone_update(self, batch: Batch) -> float:
         """One behaviour-cloning step of the actor on ``batch`` (the scripted warm start, before

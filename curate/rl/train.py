@@ -91,6 +91,10 @@ class TrainConfig:
     the buffer and the actor is cloned on one strategy first (a deviation, docs/training.md)."""
     demo_yaws: list[float] = field(default_factory=lambda: [0.0, 40.0])
     """Yaws of the scripted demonstrations (one episode per object, strategy and yaw)."""
+    demo_strategies: list[str] = field(default_factory=list)
+    """Scripted strategies of the demonstrations (curate.evaluation.scripted.STRATEGIES);
+    empty: all of them. Fewer strategies cost fewer episodes: on 446 objects each strategy and
+    yaw is 446 more."""
     bc_updates: int = 1500
     """Behaviour-cloning steps of the actor on the chosen demonstrations before SAC."""
     clone: str = "global"
@@ -148,6 +152,7 @@ class Trainer(CurriculumMixin, ValidationMixin):
             raise CurateError(f"--stage must be one of all, 1, pre, 2, not {cfg.stage!r}")
         self.cfg = cfg
         self.backend()  # a bad --backend fails here, before any work
+        self.demo_strategy_names()  # and so does a strategy name that does not exist
         self.ablation = get_ablation(cfg.ablation)
         self.out = Path(cfg.out)
         self.ckpt_dir = Path(cfg.checkpoint_dir).expanduser() if cfg.checkpoint_dir else self.out / "checkpoint"
