@@ -2,8 +2,9 @@
 # Set up curate on a fresh Debian machine: system libraries, a virtual environment, the CPU
 # build of torch, then the package itself. Idempotent; re-running only checks.
 #   bash setup.sh          runtime dependencies
-#   bash setup.sh --dev    plus test tools (pytest, ruff), Ray (the curate[ray] extra, so its
-#                          test runs) and headless Chromium for the gallery test
+#   bash setup.sh --dev    plus test tools (pytest, ruff; onnx and onnxscript for the ONNX export
+#                          test), Ray (the curate[ray] extra, so its test runs) and headless
+#                          Chromium for the gallery test
 set -euo pipefail
 cd "$(dirname "$0")"
 DEV=0

@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gallery": ("curate.sets.gallery", "write a static HTML gallery of a manifest"),
     "diff": ("curate.sets.diff", "compare two manifests; exit 1 when they differ"),
     "eval": ("curate.evaluation.cli", "run a policy over a manifest split and print the paper's table"),
-    "export": ("curate.export.cli", "write a manifest's objects and the grippers for MuJoCo: export mjcf MANIFEST --out DIR"),
+    "export": ("curate.export.cli", "export for other tools: mjcf MANIFEST --out DIR (MuJoCo), onnx STUDENT --out FILE (the camera student)"),
     "compare": ("curate.evaluation.compare", "pair two eval tables episode by episode: wins, McNemar p, S difference"),
     "train": ("curate.rl.cli", "train a pin-pression policy with SAC on a manifest's train split (the paper's curriculum)"),
     "train-student": ("curate.rl.cli", "distil a trained policy into the camera student with DAgger (depth image + pins)"),

@@ -1,1 +1,2 @@
-"""Exports of curated object sets for other simulators (``curate export``)."""
+"""Exports for other tools (``curate export``): curated object sets for other simulators
+(``mjcf``), the camera student for a robot (``onnx``)."""
