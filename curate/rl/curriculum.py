@@ -204,9 +204,10 @@ class CurriculumMixin:
         from curate.rl import demos
         from curate.rl.rollout import Task
 
+        names = self.demo_strategy_names()
         tasks = []
         for oid in self.train_ids:
-            for name in self.demo_strategy_names():
+            for name in names:
                 for yaw_i, yaw in enumerate(self.cfg.demo_yaws):
                     tasks.append(Task(episode=-1 - len(tasks), stage="demo", object_id=oid,
                                       seed=derive_seed(self.cfg.seed, "demo", oid, name, str(yaw_i)),
