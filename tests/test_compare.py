@@ -94,7 +94,8 @@ def test_compare_counts_match_the_episode_lists(runs, small_manifest, tmp_path, 
 
 def test_compare_refuses_other_seeds(runs, small_manifest, tmp_path, capsys):
     pa = runs["passive"][0]
-    table, _ = evaluate(small_manifest, SPLIT, get_policy("passive"), seed=5, episodes_per_object=2,
+    # Two episodes are enough: under another seed no (object, seed) pair can match.
+    table, _ = evaluate(small_manifest, SPLIT, get_policy("passive"), seed=5, episodes=2,
                         log_dir=None, progress=False)
     other = tmp_path / "seed5.json"
     write_table(table, other)

@@ -183,7 +183,7 @@ def test_end_to_end_mode_trains_the_encoder(small_manifest: Path, tmp_path: Path
     assert pol.encoder is not None
 
 
-def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path):
+def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "curate.cli", "train", "--manifest", str(small_manifest), "--out", str(out),
            "--steps", "60", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
@@ -210,9 +210,13 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path):
     killed_at = json.loads(progress.read_text())
     # The full checkpoint lives outside the run folder, where --checkpoint-dir put it.
     assert (tmp_path / "cache" / "killed" / "LATEST").is_file() and not (out / "checkpoint").exists()
-    # Without --resume the folder is refused, never overwritten.
-    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
-    assert r.returncode == 2 and "--resume" in r.stderr
+    # Without --resume the folder is refused, never overwritten (checked in-process: the CLI's
+    # answer is the same, and a third interpreter start-up costs seconds).
+    from curate.cli import main
+
+    capsys.readouterr()
+    assert main(cmd[3:]) == 2 and "--resume" in capsys.readouterr().err
+    assert json.loads(progress.read_text()) == killed_at
     r = subprocess.run(cmd + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     done = json.loads(progress.read_text())

@@ -131,7 +131,7 @@ def test_registry_loads_a_student_and_eval_runs_it_in_student_mode(one_iteration
     assert len(list((tmp_path / "logs").glob("*.mcap"))) == 1           # logs the state from info
 
 
-def test_resume_after_sigkill(one_iteration, manifest, tmp_path):
+def test_resume_after_sigkill(one_iteration, manifest, tmp_path, capsys):
     from curate.rl.checkpoint import load_tensors
 
     _, _, ref = one_iteration
@@ -158,8 +158,13 @@ def test_resume_after_sigkill(one_iteration, manifest, tmp_path):
     proc.wait()
     killed = json.loads(progress.read_text())
     assert killed["shards"] and len(killed["iterations"]) < 2
-    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
-    assert r.returncode == 2 and "--resume" in r.stderr                   # never overwritten
+    # Without --resume the folder is refused, never overwritten (in-process: same answer as the
+    # CLI, without another interpreter start-up).
+    from curate.cli import main
+
+    capsys.readouterr()
+    assert main(cmd[3:]) == 2 and "--resume" in capsys.readouterr().err
+    assert json.loads(progress.read_text()) == killed
     r = subprocess.run(cmd + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     done = json.loads(progress.read_text())

@@ -146,6 +146,9 @@ class Trainer(CurriculumMixin, ValidationMixin):
         from curate.rl.sac import SAC, SACConfig
         from curate.sim.env import EnvConfig, select_objects
 
+        self._created = time.monotonic()
+        """When this Trainer began to set up: a stretch's wall time counts from here, so the
+        feature table, the checkpoint load and the workers' start-up are in it."""
         if not cfg.manifest or not cfg.out:
             raise CurateError("curate train needs --manifest and --out")
         if cfg.stage not in ("all", *STAGE_ORDER):
@@ -449,7 +452,7 @@ class Trainer(CurriculumMixin, ValidationMixin):
                     "the pre-collected buffer (collected again before stage 2)",
                     "Adam's moments and the target critics' lag (targets restart from the critics)"]
         self._stretch_start = (sum(p.stage_steps.values()), p.updates, p.episodes)
-        self._stretch_t0 = time.monotonic()
+        self._stretch_t0 = self._created
         p.stretches.append({"began": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                             "from": how, "lost": lost, "transitions": 0, "updates": 0, "episodes": 0,
                             "wall_s": 0.0, "start_transitions": self._stretch_start[0]})
