@@ -2,13 +2,15 @@
 # Set up curate on a fresh Debian machine: system libraries, a virtual environment, the CPU
 # build of torch, then the package itself. Idempotent; re-running only checks.
 #   bash setup.sh          runtime dependencies
+#   bash setup.sh --lock   rewrite setup.lock and setup-dev.lock (after a pyproject.toml change)
 #   bash setup.sh --dev    plus test tools (pytest, ruff; onnx and onnxscript for the ONNX export
 #                          test), Ray (the curate[ray] extra, so its test runs) and headless
 #                          Chromium for the gallery test
 set -euo pipefail
 cd "$(dirname "$0")"
-DEV=0
+DEV=0; LOCK_ONLY=0
 [[ "${1:-}" == "--dev" ]] && DEV=1
+[[ "${1:-}" == "--lock" ]] && LOCK_ONLY=1
 
 need_apt=()
 # open3d's wheel links libusb-1.0 without shipping it.
@@ -19,7 +21,7 @@ fi
 # apt runs in the background while pip installs (the two do not touch each other's files), so
 # a fresh machine waits for the longer of them rather than their sum.
 apt_pid=""
-if ((${#need_apt[@]})); then
+if ((${#need_apt[@]})) && ! ((LOCK_ONLY)); then
   SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO="sudo"
   ( $SUDO apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need_apt[@]}" ) &
@@ -31,16 +33,66 @@ fi
 quiet_pip() { "$@" 2> >(grep -v "^WARNING: Location '.*' is ignored" >&2); }
 
 PY=${PYTHON:-python3}
+LOCK=setup.lock; EXTRAS=""
+((DEV)) && { LOCK=setup-dev.lock; EXTRAS="[dev,ray]"; }
+PIP=(.venv/bin/python -m pip install -q --no-compile --disable-pip-version-check)
+
+# setup.lock / setup-dev.lock pin every package a fresh resolve of pyproject.toml chose
+# (bash setup.sh --lock writes them). Installing the pins with --no-deps skips pip's resolver,
+# which reads the metadata of hundreds of local wheels and takes about 40 s here; two pip
+# processes share the pins, because pip unpacks one wheel at a time and leaves the other core
+# idle. Anything the pins do not cover (a stale lock, another registry) falls through to the
+# plain resolve below, so the lock only ever makes the set-up faster, never different.
+install_locked() {
+  [[ -f "$LOCK" ]] || return 1
+  # torch, ray, scipy and sympy are about half of the unpacked bytes: one process takes them.
+  local heavy='^(torch|ray|scipy|sympy|plotly|networkx)=='
+  grep -E "$heavy" "$LOCK" > .venv/lock-a.txt
+  grep -vE "$heavy|^#|^$" "$LOCK" > .venv/lock-b.txt
+  quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt & local a=$!
+  quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-b.txt & local b=$!
+  local ra=0 rb=0
+  wait "$a" || ra=$?
+  wait "$b" || rb=$?
+  ((ra == 0 && rb == 0)) || return 1
+  # setuptools and wheel (pyproject's build requirements) are in the lock, so the editable
+  # install needs no isolated build environment (which would resolve them again).
+  quiet_pip "${PIP[@]}" --no-deps --no-build-isolation -e . || return 1
+  .venv/bin/python -m pip check > /dev/null
+}
+
+if ((LOCK_ONLY)); then
+  write_lock() {  # $1: the lock file, $2: the requirement
+    local tmp; tmp=$(mktemp -d)
+    "$PY" -m venv "$tmp/venv"
+    quiet_pip "$tmp/venv/bin/python" -m pip install -q --disable-pip-version-check --dry-run --ignore-installed \
+      --report "$tmp/report.json" "torch==2.13.0" "setuptools>=68" wheel -e "$2"
+    "$PY" - "$tmp/report.json" "$1" <<'PYEOF'
+import json, sys
+report = json.load(open(sys.argv[1]))
+pins = sorted(f"{i['metadata']['name']}=={i['metadata']['version']}" for i in report["install"]
+              if i["metadata"]["name"] != "curate")
+with open(sys.argv[2], "w") as fh:
+    fh.write("# Written by `bash setup.sh --lock` from a fresh resolve of pyproject.toml: a speed-up\n"
+             "# for setup.sh (no resolver), never a constraint; a pin that cannot be installed falls\n"
+             "# back to the plain resolve.\n")
+    fh.write("\n".join(pins) + "\n")
+print(f"{sys.argv[2]}: {len(pins)} pins")
+PYEOF
+    rm -rf "$tmp"
+  }
+  write_lock setup.lock "." && write_lock setup-dev.lock ".[dev,ray]"
+  exit 0
+fi
+
 [[ -x .venv/bin/python ]] || "$PY" -m venv .venv
 # torch first, pinned: the CPU wheel is on this machine's disk, and a looser request would pull CUDA.
 # --no-compile, then compileall on every core: pip compiles the bytecode of torch, ray and
 # open3d one file at a time. The bytecode must exist before the tests run: with
 # PYTHONDONTWRITEBYTECODE set (as on these machines) Python would compile on every import.
-quiet_pip .venv/bin/python -m pip install -q --no-compile --disable-pip-version-check "torch==2.13.0"
-if ((DEV)); then
-  quiet_pip .venv/bin/python -m pip install -q --no-compile --disable-pip-version-check -e ".[dev,ray]"
-else
-  quiet_pip .venv/bin/python -m pip install -q --no-compile --disable-pip-version-check -e .
+if ! install_locked; then
+  quiet_pip "${PIP[@]}" "torch==2.13.0"
+  quiet_pip "${PIP[@]}" -e ".$EXTRAS"
 fi
 .venv/bin/python -m compileall -q -j 0 .venv/lib/python*/site-packages > /dev/null 2>&1 || true
 if [[ -n "$apt_pid" ]]; then

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
+import statistics
+from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,6 +18,48 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 REPO = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("CURATE_SHARED", REPO.parent / "shared")).resolve()
 DATASETS = SHARED / "datasets"
+
+
+DURATIONS = Path(__file__).with_name("durations.json")
+"""Seconds per test file (setup, call and teardown of its tests), from ``pytest --store-durations``."""
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--store-durations", action="store_true",
+                     help=f"write {DURATIONS.name}: the seconds each test file took in this run")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Heaviest files first. Under ``--dist loadfile`` the workers take whole files in
+    collection order, so a heavy file reached last runs alone on one core while the other
+    idles; longest-first keeps the tail short. Within a file the order is unchanged."""
+    try:
+        weights = json.loads(DURATIONS.read_text())
+    except (OSError, ValueError):
+        return
+    if not weights:
+        return
+    unknown = statistics.median(weights.values())  # a new file: assume a typical one
+    items.sort(key=lambda it: -weights.get(it.nodeid.split("::")[0], unknown))
+
+
+_file_seconds: defaultdict[str, float] = defaultdict(float)
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    _file_seconds[report.nodeid.split("::")[0]] += report.duration
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    # Under xdist the controller receives every worker's reports; only it writes.
+    # The files this run did not touch keep their old figures.
+    if session.config.getoption("store_durations") and not hasattr(session.config, "workerinput"):
+        try:
+            old = json.loads(DURATIONS.read_text())
+        except (OSError, ValueError):
+            old = {}
+        old.update({k: round(v, 2) for k, v in _file_seconds.items()})
+        DURATIONS.write_text(json.dumps(dict(sorted(old.items())), indent=1) + "\n")
 
 
 @pytest.fixture(scope="session")
