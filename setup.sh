@@ -39,25 +39,32 @@ PIP=(.venv/bin/python -m pip install -q --no-compile --disable-pip-version-check
 
 # setup.lock / setup-dev.lock pin every package a fresh resolve of pyproject.toml chose
 # (bash setup.sh --lock writes them). Installing the pins with --no-deps skips pip's resolver,
-# which reads the metadata of hundreds of local wheels and takes about 40 s here; two pip
-# processes share the pins, because pip unpacks one wheel at a time and leaves the other core
-# idle. Anything the pins do not cover (a stale lock, another registry) falls through to the
-# plain resolve below, so the lock only ever makes the set-up faster, never different.
+# which reads the metadata of hundreds of local wheels, and two pip processes share the pins,
+# because one pip works on one package at a time and leaves the other core idle. Measured back
+# to back on a fresh venv here: 171.6 s for the plain resolve, 113.5 s with the locks
+# (setup.sh --dev, whole). Anything the pins do not cover (a stale lock, another registry)
+# falls through to the plain resolve below, so the lock only makes the set-up faster, never
+# different.
 install_locked() {
   [[ -f "$LOCK" ]] || return 1
-  # torch, ray, scipy and sympy are about half of the unpacked bytes: one process takes them.
-  local heavy='^(torch|ray|scipy|sympy|plotly|networkx)=='
-  grep -E "$heavy" "$LOCK" > .venv/lock-a.txt
-  grep -vE "$heavy|^#|^$" "$LOCK" > .venv/lock-b.txt
-  quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt & local a=$!
+  # pip spends about 0.3 s per requirement finding it before it unpacks anything, so the
+  # halves alternate line by line (each gets half of the small packages) and the two largest
+  # wheels, torch and open3d, go one to each. The build requirements go in the first half,
+  # which then installs the package itself while the second is still unpacking.
+  local pins; pins=$(grep -vE '^(#|$)' "$LOCK")
+  { grep -E '^(torch|setuptools|wheel)==' <<<"$pins"
+    grep -vE '^(torch|open3d|setuptools|wheel)==' <<<"$pins" | awk 'NR % 2 == 1'; } > .venv/lock-a.txt
+  { grep -E '^open3d==' <<<"$pins"
+    grep -vE '^(torch|open3d|setuptools|wheel)==' <<<"$pins" | awk 'NR % 2 == 0'; } > .venv/lock-b.txt
+  # --no-build-isolation: setuptools and wheel (pyproject's build requirements) come from the
+  # lock, so the editable install resolves nothing either.
+  ( quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt \
+      && quiet_pip "${PIP[@]}" --no-deps --no-build-isolation -e . ) & local a=$!
   quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-b.txt & local b=$!
   local ra=0 rb=0
   wait "$a" || ra=$?
   wait "$b" || rb=$?
   ((ra == 0 && rb == 0)) || return 1
-  # setuptools and wheel (pyproject's build requirements) are in the lock, so the editable
-  # install needs no isolated build environment (which would resolve them again).
-  quiet_pip "${PIP[@]}" --no-deps --no-build-isolation -e . || return 1
   .venv/bin/python -m pip check > /dev/null
 }
 
@@ -94,7 +101,11 @@ if ! install_locked; then
   quiet_pip "${PIP[@]}" "torch==2.13.0"
   quiet_pip "${PIP[@]}" -e ".$EXTRAS"
 fi
-.venv/bin/python -m compileall -q -j 0 .venv/lib/python*/site-packages > /dev/null 2>&1 || true
+# Left out: the packages' own test suites, and plotly, dash, jedi, pip and setuptools, which
+# come as dependencies (of open3d's web viewer, IPython, the venv) but which nothing here
+# imports; about a quarter of the files. Were one imported, it would compile on import.
+.venv/bin/python -m compileall -q -j 0 -x '/tests?/|site-packages/(plotly|dash|jedi|pip|setuptools)/' \
+  .venv/lib/python*/site-packages > /dev/null 2>&1 || true
 if [[ -n "$apt_pid" ]]; then
   wait "$apt_pid" || { echo "setup.sh: apt-get install ${need_apt[*]} failed" >&2; exit 1; }
 fi
