@@ -101,10 +101,11 @@ if ! install_locked; then
   quiet_pip "${PIP[@]}" "torch==2.13.0"
   quiet_pip "${PIP[@]}" -e ".$EXTRAS"
 fi
-# Left out: the packages' own test suites, and plotly, dash, jedi, pip and setuptools, which
-# come as dependencies (of open3d's web viewer, IPython, the venv) but which nothing here
-# imports; about a quarter of the files. Were one imported, it would compile on import.
-.venv/bin/python -m compileall -q -j 0 -x '/tests?/|site-packages/(plotly|dash|jedi|pip|setuptools)/' \
+# Left out: the packages' own test suites, and jedi, pip and setuptools, which come as
+# dependencies (of IPython, of the venv) but which nothing here imports (python -X importtime
+# over curate's modules, torch, open3d, ray and the test collection); about a sixth of the
+# files. Were one imported, it would compile on import. (open3d does import dash and plotly.)
+.venv/bin/python -m compileall -q -j 0 -x '/tests?/|site-packages/(jedi|pip|setuptools)/' \
   .venv/lib/python*/site-packages > /dev/null 2>&1 || true
 if [[ -n "$apt_pid" ]]; then
   wait "$apt_pid" || { echo "setup.sh: apt-get install ${need_apt[*]} failed" >&2; exit 1; }
