@@ -51,11 +51,11 @@ install_locked() {
   # halves alternate line by line (each gets half of the small packages) and the two largest
   # wheels, torch and open3d, go one to each. The build requirements go in the first half,
   # which then installs the package itself while the second is still unpacking.
-  local pins; pins=$(grep -vE '^(#|$)' "$LOCK")
-  { grep -E '^(torch|setuptools|wheel)==' <<<"$pins"
-    grep -vE '^(torch|open3d|setuptools|wheel)==' <<<"$pins" | awk 'NR % 2 == 1'; } > .venv/lock-a.txt
-  { grep -E '^open3d==' <<<"$pins"
-    grep -vE '^(torch|open3d|setuptools|wheel)==' <<<"$pins" | awk 'NR % 2 == 0'; } > .venv/lock-b.txt
+  local pins small
+  pins=$(grep -vE '^(#|$)' "$LOCK")
+  small=$(grep -vE '^(torch|open3d|setuptools|wheel)==' <<<"$pins")
+  { grep -E '^(torch|setuptools|wheel)==' <<<"$pins"; awk 'NR % 2 == 1' <<<"$small"; } > .venv/lock-a.txt
+  { grep -E '^open3d==' <<<"$pins"; awk 'NR % 2 == 0' <<<"$small"; } > .venv/lock-b.txt
   # --no-build-isolation: setuptools and wheel (pyproject's build requirements) come from the
   # lock, so the editable install resolves nothing either.
   ( quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt \
@@ -93,7 +93,8 @@ PYEOF
 fi
 
 [[ -x .venv/bin/python ]] || "$PY" -m venv .venv
-# torch first, pinned: the CPU wheel is on this machine's disk, and a looser request would pull CUDA.
+# Both paths pin torch to the CPU build on this machine's disk (the lock, or torch first in the
+# plain resolve): a looser request would pull CUDA.
 # --no-compile, then compileall on every core: pip compiles the bytecode of torch, ray and
 # open3d one file at a time. The bytecode must exist before the tests run: with
 # PYTHONDONTWRITEBYTECODE set (as on these machines) Python would compile on every import.

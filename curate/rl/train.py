@@ -189,7 +189,6 @@ class Trainer(CurriculumMixin, ValidationMixin):
         self._last_ckpt = time.monotonic()
         self._stretch_start: tuple[int, int, int] | None = None
         """Transitions, updates and episodes when this stretch began (begin_stretch)."""
-        self._stretch_t0 = 0.0
         self.tb: Any = None
         self.pool: Any = None
 
@@ -452,7 +451,6 @@ class Trainer(CurriculumMixin, ValidationMixin):
                     "the pre-collected buffer (collected again before stage 2)",
                     "Adam's moments and the target critics' lag (targets restart from the critics)"]
         self._stretch_start = (sum(p.stage_steps.values()), p.updates, p.episodes)
-        self._stretch_t0 = self._created
         p.stretches.append({"began": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                             "from": how, "lost": lost, "transitions": 0, "updates": 0, "episodes": 0,
                             "wall_s": 0.0, "start_transitions": self._stretch_start[0]})
@@ -465,7 +463,7 @@ class Trainer(CurriculumMixin, ValidationMixin):
         t0, u0, e0 = self._stretch_start
         p.stretches[-1].update(transitions=sum(p.stage_steps.values()) - t0, updates=p.updates - u0,
                                episodes=p.episodes - e0,
-                               wall_s=round(time.monotonic() - self._stretch_t0, 1))
+                               wall_s=round(time.monotonic() - self._created, 1))
 
     def final_eval(self) -> dict[str, Any]:
         from curate.evaluation.eval import evaluate
