@@ -96,6 +96,20 @@ def test_friction_sweep(manifest, tmp_path):
     assert (tmp_path / "sweep" / "object_lateral_friction=0.0" / "table.json").is_file()
 
 
+def test_sweep_logs_with_the_flags_of_a_single_eval(manifest, tmp_path):
+    """--log-camera and --log-hz reach every value's logs, as they do without --sweep."""
+    from curate.episodes.reader import read_episode
+
+    out = tmp_path / "cam"
+    rc = main(["eval", "--manifest", str(manifest), "--split", "test", "--policy", "passive",
+               "--sweep", "friction", "--sweep-values", "0.2", "--episodes", "1", "--log-camera",
+               "--log-hz", "0", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    (log,) = sorted((out / "object_lateral_friction=0.2").glob("*.mcap"))
+    ep = read_episode(log)
+    assert ep.metadata["log_camera"] is True and ep.has_camera
+    assert ep.metadata["log_rate"] == "control" and len(ep.camera) == len(ep.messages("/info"))
+
 def test_bad_inputs(manifest, tmp_path):
     with pytest.raises(CurateError, match="unknown policy"):
         evaluate(manifest, "all", get_policy("no-such-policy"), progress=False)

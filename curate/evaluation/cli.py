@@ -100,7 +100,7 @@ def run_eval(args: argparse.Namespace) -> int:
         out_dir = Path(args.out).with_suffix("") if args.out else log_dir
         kw = dict(out_dir=out_dir, episodes=args.episodes, workers=workers, seed=args.seed,
                   log=args.log, progress=args.progress, episodes_per_object=args.episodes_per_object,
-                  backend=backend)
+                  backend=backend, log_hz=args.log_hz, log_camera=args.log_camera)
         if len(policies) == 1:
             summary = sweep(args.sweep, args.sweep_values, configs[policies[0]], args.manifest,
                             args.split, objs[policies[0]], **kw)

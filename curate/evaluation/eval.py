@@ -265,8 +265,11 @@ def sweep(
     progress: bool = True,
     episodes_per_object: int | None = None,
     backend: Any = None,
+    log_hz: float = 20.0,
+    log_camera: bool = False,
 ) -> dict[str, Any]:
     """Evaluate once per value of one EnvConfig field; write each table and a summary.
+    ``log_hz`` and ``log_camera`` are :func:`evaluate`'s, for every value's logs.
 
     Returns: ``{"sweep", "field", "values", "tables"}`` (also written to
     ``out_dir/sweep-<name>.json`` with a line plot beside it).
@@ -284,7 +287,8 @@ def sweep(
         sub = out_dir / safe_name(f"{field}={v}")
         table, _ = evaluate(manifest, split, policy, config=cfg, episodes=episodes, workers=workers,
                             seed=seed, log_dir=sub if log else None, progress=progress,
-                            episodes_per_object=episodes_per_object, backend=backend)
+                            episodes_per_object=episodes_per_object, backend=backend,
+                            log_hz=log_hz, log_camera=log_camera)
         table = {**table, "sweep": {"field": field, "value": v}}
         write_table(table, sub / "table.json")
         tables.append(table)
