@@ -106,11 +106,15 @@ fi
 # dependencies (of IPython, of the venv) but which nothing here imports (python -X importtime
 # over curate's modules, torch, open3d, ray and the test collection); about a sixth of the
 # files. Were one imported, it would compile on import. (open3d does import dash and plotly.)
+# curate's own modules too: the tests start a few hundred interpreters (spawned pool workers,
+# the CLI in subprocesses), and each would compile the modules it imports.
+t_pip=$SECONDS
 .venv/bin/python -m compileall -q -j 0 -x '/tests?/|site-packages/(jedi|pip|setuptools)/' \
-  .venv/lib/python*/site-packages > /dev/null 2>&1 || true
+  .venv/lib/python*/site-packages curate > /dev/null 2>&1 || true
+t_compile=$SECONDS
 if [[ -n "$apt_pid" ]]; then
   wait "$apt_pid" || { echo "setup.sh: apt-get install ${need_apt[*]} failed" >&2; exit 1; }
 fi
 .venv/bin/python -c "import open3d, pybullet, coacd, torch, trimesh, mcap, mujoco" 2>/dev/null \
   || { echo "setup.sh: an installed dependency failed to import" >&2; exit 1; }
-echo "setup.sh: ready (.venv)"
+echo "setup.sh: ready (.venv) in ${SECONDS} s (packages ${t_pip} s, bytecode $((t_compile - t_pip)) s)"
