@@ -102,15 +102,21 @@ if ! install_locked; then
   quiet_pip "${PIP[@]}" "torch==2.13.0"
   quiet_pip "${PIP[@]}" -e ".$EXTRAS"
 fi
-# Left out: the packages' own test suites, and jedi, pip and setuptools, which come as
-# dependencies (of IPython, of the venv) but which nothing here imports (python -X importtime
-# over curate's modules, torch, open3d, ray and the test collection); about a sixth of the
-# files. Were one imported, it would compile on import. (open3d does import dash and plotly.)
-# curate's own modules too: the tests start a few hundred interpreters (spawned pool workers,
-# the CLI in subprocesses), and each would compile the modules it imports.
+# Left out: the packages' own test suites, and what no process of the test suite imported (a
+# census: every interpreter of a full pytest run, spawned workers and CLI subprocesses
+# included, wrote its sys.modules at exit): jedi, pip, setuptools, IPython, prompt_toolkit,
+# pybullet's example envs, Ray's libraries (RLlib, Data, Serve, Train, Tune, LLM, AIR),
+# sympy.physics, open3d's ML and examples, numpy.distutils. A fifth of the files; the phase
+# took 32.9 s instead of 40.2 (two runs each, alternating). Were one imported, it would
+# compile on import. (open3d does import dash and plotly.)
+# curate's own modules too: in the census, 77 interpreters that exited normally imported curate
+# (spawned pool workers, the CLI in subprocesses; killed ones come on top), and each would
+# compile the modules it imports.
 t_pip=$SECONDS
-.venv/bin/python -m compileall -q -j 0 -x '/tests?/|site-packages/(jedi|pip|setuptools)/' \
-  .venv/lib/python*/site-packages curate > /dev/null 2>&1 || true
+skip='/(tests?|SelfTest)/|site-packages/(jedi|pip|setuptools|pybullet_envs|pybullet_examples|IPython|prompt_toolkit)/'
+skip+='|site-packages/ray/(rllib|data|serve|train|tune|llm|air)/|site-packages/sympy/physics/'
+skip+='|site-packages/open3d/(_ml3d|examples)/|site-packages/numpy/distutils/'
+.venv/bin/python -m compileall -q -j 0 -x "$skip" .venv/lib/python*/site-packages curate > /dev/null 2>&1 || true
 t_compile=$SECONDS
 if [[ -n "$apt_pid" ]]; then
   wait "$apt_pid" || { echo "setup.sh: apt-get install ${need_apt[*]} failed" >&2; exit 1; }
