@@ -4,7 +4,7 @@
                                              [--workers 2] [--out episodes.json]
 
 A run validates on each of its validation objects at each of its validation yaws, seeded as
-``curate train`` seeds them (``derive_seed(seed, "val", object, yaw)``), in ``gwl`` mode, under
+``curate train`` seeds them (``curate.rl.validation.val_seed``), in ``gwl`` mode, under
 the env settings in its ``config.json``. This script runs other policies on exactly those
 episodes, so that their rates sit beside the run's validation curve: passive reproduces the
 ``passive_val_S`` of the run's ``progress.json`` (the script says whether it does). It prints:
@@ -60,7 +60,7 @@ def _run(task: tuple[str, str, float, int]) -> tuple[str, str, float, bool]:
 
 def main(argv: list[str] | None = None) -> int:
     from curate.evaluation.stats import mcnemar_exact
-    from curate.seeding import derive_seed
+    from curate.rl.validation import paired_counts, val_seed
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run", type=Path, help="a training run's folder (its config.json)")
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{a.run}: the run has no validation objects", file=sys.stderr)
         return 2
     names = list(dict.fromkeys(["passive", *a.policies]))
-    tasks = [(p, oid, float(y), derive_seed(seed, "val", oid, f"{y:g}")) for p in names for oid in ids for y in yaws]
+    tasks = [(p, oid, float(y), val_seed(seed, oid, y)) for p in names for oid in ids for y in yaws]
     with get_context("spawn").Pool(max(1, a.workers), initializer=_init,
                                    initargs=(str(ROOT / cfg["train"]["manifest"]), cfg)) as pool:
         done = pool.map(_run, tasks, chunksize=4)
@@ -91,8 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"passive: {rate['passive']:.1f}% (the run logged {logged:.1f}%: "
               f"{'the same episodes' if same else 'NOT the same episodes'})")
     for p in names[1:]:
-        w = sum(res[p][k] and not res["passive"][k] for k in keys)
-        lo = sum(res["passive"][k] and not res[p][k] for k in keys)
+        w, lo = paired_counts([res[p][k] for k in keys], [res["passive"][k] for k in keys])
         print(f"{p}: {rate[p]:.1f}%  vs passive {w} / {lo}, p = {mcnemar_exact(w, lo):.3g}")
     scripted = [p for p in names if p.startswith("scripted:")]
     if scripted:

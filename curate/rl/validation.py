@@ -42,7 +42,7 @@ class ValidationMixin:
         for oid in self.val_ids:
             for yaw in self.cfg.val_yaws:
                 self.pool.submit(Task(episode=-100000 - k, stage="val", object_id=oid,
-                                      seed=derive_seed(self.cfg.seed, "val", oid, f"{yaw:g}"),
+                                      seed=val_seed(self.cfg.seed, oid, yaw),
                                       mode=self.ablation.mode or "gwl", policy=policy,
                                       version=self.progress.version, yaw=yaw))
                 k += 1
@@ -83,6 +83,12 @@ class ValidationMixin:
         elif not (self.out / "policy.safetensors").is_file():
             ck.save_policy(self)
         log.info("validation: %s", entry)
+
+
+def val_seed(seed: int, object_id: str, yaw: float) -> int:
+    """The seed of the validation episode of ``object_id`` at ``yaw`` degrees in a run seeded
+    ``seed`` (``bench/val_strategies.py`` replays the same episodes)."""
+    return derive_seed(seed, "val", object_id, f"{yaw:g}")
 
 
 def paired_counts(a: list[bool], b: list[bool] | None) -> tuple[int, int]:
