@@ -61,6 +61,18 @@ CAMERA_FIELDS = ("camera_width", "camera_height", "camera_vfov_deg", "camera_sta
 student's input shape) and the sensor noise it is trained under; ``curate train-student``
 takes them as flags and the student records them in its env_overrides."""
 
+NOISE_FIELDS = ("camera_depth_noise", "camera_depth_dropout", "camera_depth_unit_m", "camera_jitter_m",
+                "camera_jitter_deg", "pin_noise_m")
+"""The CAMERA_FIELDS that model the sensors' errors rather than the camera's geometry: setting
+them changes what a student sees, never its input shape."""
+
+SIM2REAL_NOISE = {"camera_depth_noise": 0.08, "camera_depth_dropout": 0.02, "camera_depth_unit_m": 0.0001,
+                  "camera_jitter_m": 0.002, "camera_jitter_deg": 1.0, "pin_noise_m": 0.0005}
+"""The suggested sim-to-real values of NOISE_FIELDS, with their sources in docs/observation.md
+("Noise for sim-to-real"): the D405's depth noise, unit and an assumed dropout, a mount
+error, and an assumed pin-reading noise. ``python -m curate.rl.report --noise`` evaluates
+with them."""
+
 
 @dataclass
 class StudentConfig:

@@ -30,6 +30,7 @@ import datetime
 import io
 import logging
 import signal
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -325,7 +326,8 @@ class DAggerProgress:
     """The run seed and the initial weights' seed (every other seed is in its shard or
     iteration record). No generator state is carried: each unit of work seeds its own."""
     stretches: list[dict[str, Any]] = field(default_factory=list)
-    """One record per start or resume: when, and how much was already done."""
+    """One record per start or resume: when, how much was already done, and its wall time so
+    far (``wall_s``, updated at every write: the last value a killed stretch wrote stands)."""
 
 
 class DAgger:
@@ -372,6 +374,7 @@ class DAgger:
         self.record: dict[str, Any] = {}
         """The student's config.json (set by :meth:`run`)."""
         self._shards: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+        self._stretch_t0: float | None = None
 
     # -- seeds ------------------------------------------------------------------------------
     def init_seed(self) -> int:
@@ -426,6 +429,8 @@ class DAgger:
     def write_progress(self) -> None:
         from curate.rl.checkpoint import write_json
 
+        if self.progress.stretches and self._stretch_t0 is not None:
+            self.progress.stretches[-1]["wall_s"] = round(time.perf_counter() - self._stretch_t0, 1)
         write_json(self.out / "progress.json", dataclasses.asdict(self.progress))
 
     def _load_progress(self) -> None:
@@ -464,6 +469,7 @@ class DAgger:
             raise CurateError(f"{self.out}: a run is already there; pass --resume to go on, or choose another --out")
         write_json(self.out / "config.json", record)
         self.record = record
+        self._stretch_t0 = time.perf_counter()
         self.progress.stretches.append({
             "began": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "from": "resume" if self.cfg.resume else "start",
@@ -520,6 +526,7 @@ class DAgger:
                          min(cfg.episodes_per_iteration, (chunk + 1) * cfg.episodes_per_shard))
         mix = MixturePolicy(self.teacher, student if it > 0 else None, beta)
         results = []
+        t0 = time.perf_counter()
         for k in tqdm(episodes, desc=f"iteration {it} shard {chunk} (beta {beta:.2f})", unit="ep",
                       disable=not cfg.progress, leave=False):
             oid = self.train_ids[(it * cfg.episodes_per_iteration + k) % len(self.train_ids)]
@@ -538,7 +545,8 @@ class DAgger:
         self._shards[(it, chunk)] = arrays
         self.progress.shards.append({"iteration": it, "chunk": chunk, "file": name, "sha256": sha,
                                      "episodes": list(episodes), "transitions": int(len(arrays["t"])),
-                                     "beta": beta, "results": results})
+                                     "beta": beta, "wall_s": round(time.perf_counter() - t0, 1),
+                                     "results": results})
         self.write_progress()
 
     def dataset(self, upto: int) -> dict[str, np.ndarray]:
@@ -566,7 +574,9 @@ class DAgger:
         else:
             net = student.net
         seed = self.fit_seed(it)
+        t0 = time.perf_counter()
         stats = fit(net, data, self.cfg, seed)
+        fit_s = time.perf_counter() - t0
         net.eval()
         weights = Path("iterations") / f"student-{it:03d}.safetensors"
         save_tensors(student_state(net), self.out / weights)
@@ -578,13 +588,15 @@ class DAgger:
                "new_transitions": int(sum(r["transitions"] for r in shards)),
                "episodes": len(results), "success": float(np.mean([x["success"] for x in results])),
                "teacher_share": sum(x["teacher_steps"] for x in results) / max(1, steps),
+               "rollout_s": round(sum(r.get("wall_s", 0.0) for r in shards), 1), "fit_s": round(fit_s, 1),
                **stats, "weights": str(weights), "sha256": sha256_file(self.out / weights)}
         # Weights before the record: a kill in between refits from the same data and seed.
         self.progress.iterations.append(rec)
         self.write_progress()
         print(f"iteration {it}: beta {rec['beta']:.2f}, {rec['episodes']} episodes (S {100 * rec['success']:.0f}%, "
               f"teacher acted {100 * rec['teacher_share']:.0f}% of steps), {rec['transitions']} states; "
-              f"loss {stats['loss_before']['loss']:.4f} -> {stats['loss_after']['loss']:.4f}", flush=True)
+              f"loss {stats['loss_before']['loss']:.4f} -> {stats['loss_after']['loss']:.4f}; "
+              f"rollouts {rec['rollout_s']:.0f} s, fit {rec['fit_s']:.0f} s", flush=True)
         return StudentPolicy(net, name=self.out.name)
 
 

@@ -3,7 +3,10 @@ objects, seeds and settings, with paired tests (``eval.json`` / ``eval.md`` of a
 
     python -m curate.rl.report --policy policies/NAME --manifest M \
         [--splits test tag:chal-h tag:chal-t] [--baselines passive wsg50 random] \
-        [--episodes-per-object K] [--yaw-range-deg Y] [--workers 2]
+        [--episodes-per-object K] [--yaw-range-deg Y] [--workers 2] [--noise]
+
+A baseline may also be a policy folder (a student's teacher). ``--noise`` runs the policy once
+more with the sensor noise on, for a camera student.
 
 Every row runs ``curate.evaluation.eval.evaluate`` with the same ``EnvConfig`` (the documented physics;
 only the gripper differs for the WSG50, and the encoder the policy was trained with), the
@@ -22,19 +25,30 @@ from pathlib import Path
 from typing import Any
 
 from curate.errors import CurateError
+from curate.rl.config import NOISE_FIELDS, SIM2REAL_NOISE
 
 
 def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str], baselines: list[str],
                   episodes_per_object: int = 1, yaw_range_deg: float = 0.0, workers: int = 2, seed: int = 0,
                   log_policy: bool = True, progress: bool = True,
-                  baseline_tables: str | Path | None = None) -> dict[str, Any]:
+                  baseline_tables: str | Path | None = None,
+                  noise: dict[str, float] | None = None) -> dict[str, Any]:
     """Evaluate the policy and the baselines on each split; write eval.json, eval.md and the
     per-run tables into the policy folder. Returns the eval.json document.
 
     ``baseline_tables``: a folder of baseline tables as ``bench/baselines_table.py`` writes
     them (``<baseline>/<split>.json``); a baseline whose table is there with the same episodes
     per object, yaw range and seed is read from it instead of run again (the same episodes:
-    the pairing checks their objects and seeds)."""
+    the pairing checks their objects and seeds).
+
+    A baseline may be a policy folder (a camera student's teacher, say): it is loaded and run
+    like the policy, and its row and pairing carry the folder's name.
+
+    ``noise``: EnvConfig sensor-noise fields (``curate.sim.env.SIM2REAL_NOISE``, say). The
+    policy then runs each split a second time with them set, on the same episodes, and the
+    split's block gains ``"noise"``: the settings, that row, and its pairing with the noise-free
+    policy and with every baseline. The baselines are not re-run: noise only touches the camera
+    student's observation, and no baseline reads it."""
     from curate.evaluation.baselines import get_baseline
     from curate.evaluation.compare import compare_tables
     from curate.evaluation.eval import evaluate, run_name
@@ -52,10 +66,21 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
     }
     pol = load_policy(str(pdir))
     runs: dict[str, Any] = {str(pdir): pol}
+    labels = {str(pdir): pdir.name}
     for name in baselines:
         runs[name] = get_baseline(name)
+        labels[name] = name
+        if runs[name] is None and Path(name).is_dir():
+            runs[name], labels[name] = load_policy(name), Path(name).name
         if runs[name] is None:
-            raise CurateError(f"{name!r} is not a baseline (choose from curate.evaluation.baselines.BASELINES)")
+            raise CurateError(f"{name!r} is neither a baseline (curate.evaluation.baselines.BASELINES) "
+                              "nor a policy folder")
+    if len(set(labels.values())) < len(labels):
+        raise CurateError(f"two rows would share a name: {sorted(labels.values())}")
+    if noise:
+        bad = sorted(set(noise) - set(NOISE_FIELDS))
+        if bad:
+            raise CurateError(f"not sensor-noise fields: {bad} (choose from {', '.join(NOISE_FIELDS)})")
     for split in splits:
         rows: dict[str, Any] = {}
         paths: dict[str, Path] = {}
@@ -63,7 +88,7 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
             # evaluate() adds the policy's own env settings (its encoder, an ablation's mode).
             gripper = runs[name].gripper
             cfg = EnvConfig(gripper=gripper, yaw_range_deg=yaw_range_deg)
-            label = pdir.name if name == str(pdir) else name
+            label = labels[name]
             log_dir = None
             if log_policy and name == str(pdir):
                 log_dir = Path("logs") / run_name(label, split, seed, Path(manifest).name.split(".")[0])
@@ -80,14 +105,42 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
                 rows[label]["logs"] = str(log_dir)
         paired = {}
         for b in baselines:
-            c = compare_tables(paths[pdir.name], paths[b])
-            paired[b] = c["overall"]
+            c = compare_tables(paths[pdir.name], paths[labels[b]])
+            paired[labels[b]] = c["overall"]
         doc["splits"][split] = {"rows": rows, "paired_vs": paired, "env": dataclasses.asdict(EnvConfig(yaw_range_deg=yaw_range_deg))}
+        if noise:
+            doc["splits"][split]["noise"] = _noise_block(
+                pol, pdir.name, manifest, split, noise, paths, [labels[b] for b in baselines], out_dir,
+                episodes_per_object=episodes_per_object, yaw_range_deg=yaw_range_deg, workers=workers,
+                seed=seed, progress=progress)
         if split == "tag:chal-h":
             doc["splits"][split]["height_bands"] = height_bands(manifest, paths)
     (pdir / "eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
     (pdir / "eval.md").write_text(to_markdown(doc))
     return doc
+
+
+def _noise_block(pol: Any, label: str, manifest: str | Path, split: str, noise: dict[str, float],
+                 paths: dict[str, Path], baselines: list[str], out_dir: Path, *, episodes_per_object: int,
+                 yaw_range_deg: float, workers: int, seed: int, progress: bool) -> dict[str, Any]:
+    """The policy once more on the split's episodes with the sensor noise on: its row, and its
+    pairing with the noise-free run (``label``) and with each baseline."""
+    from curate.evaluation.compare import compare_tables
+    from curate.evaluation.eval import evaluate
+    from curate.evaluation.metrics import write_table
+    from curate.sim.env import EnvConfig
+
+    cfg = EnvConfig(gripper=pol.gripper, yaw_range_deg=yaw_range_deg, **noise)
+    table, _ = evaluate(manifest, split, pol, config=cfg, episodes_per_object=episodes_per_object,
+                        workers=workers, seed=seed, progress=progress)
+    path = out_dir / f"{split.replace(':', '-')}-{label}-noise.json"
+    write_table(table, path)
+    paired = {}
+    for other in [label, *baselines]:
+        paired[other] = compare_tables(path, paths[other])["overall"]
+    return {"settings": dict(sorted(noise.items())),
+            "row": {k: table["overall"].get(k) for k in ("n", "S", "S_ci", "Q1", "T", "GwL", "GtL")},
+            "paired_vs": paired}
 
 
 def _stored_baseline(folder: str | Path | None, name: str, split: str, episodes_per_object: int,
@@ -173,6 +226,19 @@ def to_markdown(doc: dict[str, Any]) -> str:
         for b, c in block["paired_vs"].items():
             lines.append(f"| {b} | {c['wins']} | {c['losses']} | {c['ties']} | {c['diff']:+.1f} | "
                          f"[{c['diff_ci'][0]:+.1f}, {c['diff_ci'][1]:+.1f}] | {c['p_mcnemar']:.3g} |")
+        nb = block.get("noise")
+        if nb:
+            r = nb["row"]
+            ci = r.get("S_ci") or [None, None]
+            settings = ", ".join(f"`{k}` {v:g}" for k, v in nb["settings"].items())
+            lines += ["", f"With the sensor noise on ({settings}), the same episodes: "
+                      f"{doc['policy']} holds {_pct(r['S'])}% [{_pct(ci[0])}, {_pct(ci[1])}] (n {r['n']}).", "",
+                      "| noisy against | wins | losses | ties | S diff (points) | 95% CI | McNemar p |",
+                      "|---|---|---|---|---|---|---|"]
+            for b, c in nb["paired_vs"].items():
+                name = f"{b} (noise off)" if b == doc["policy"] else b
+                lines.append(f"| {name} | {c['wins']} | {c['losses']} | {c['ties']} | {c['diff']:+.1f} | "
+                             f"[{c['diff_ci'][0]:+.1f}, {c['diff_ci'][1]:+.1f}] | {c['p_mcnemar']:.3g} |")
         hb = block.get("height_bands")
         if hb:
             mm = 1000 * hb["limit_m"]
@@ -201,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-log", dest="log", action="store_false", help="no MCAP logs of the policy's episodes")
     ap.add_argument("--baseline-tables", default=None,
                     help="folder of stored baseline tables (bench/baselines_table.py --out) to reuse")
+    ap.add_argument("--noise", action="store_true",
+                    help="run the policy a second time per split with the suggested sim-to-real sensor noise "
+                         "(curate.rl.config.SIM2REAL_NOISE, docs/observation.md) and pair it (a camera student)")
     ap.add_argument("--stretches", action="store_true",
                     help="only print the run's budget, stretch by stretch (from its progress.json)")
     a = ap.parse_args(argv)
@@ -212,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         doc = policy_report(a.policy, a.manifest, splits=a.splits, baselines=a.baselines,
                             episodes_per_object=a.episodes_per_object, yaw_range_deg=a.yaw_range_deg,
-                            workers=a.workers, seed=a.seed, log_policy=a.log, baseline_tables=a.baseline_tables)
+                            workers=a.workers, seed=a.seed, log_policy=a.log, baseline_tables=a.baseline_tables,
+                            noise=dict(SIM2REAL_NOISE) if a.noise else None)
     except CurateError as e:
         print(f"report: error: {e}", file=sys.stderr)
         return 2
