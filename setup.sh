@@ -113,10 +113,22 @@ fi
 # (spawned pool workers, the CLI in subprocesses; killed ones come on top), and each would
 # compile the modules it imports.
 t_pip=$SECONDS
-skip='/(tests?|SelfTest)/|site-packages/(jedi|pip|setuptools|pybullet_envs|pybullet_examples|IPython|prompt_toolkit)/'
-skip+='|site-packages/ray/(rllib|data|serve|train|tune|llm|air)/|site-packages/sympy/physics/'
-skip+='|site-packages/open3d/(_ml3d|examples)/|site-packages/numpy/distutils/'
-.venv/bin/python -m compileall -q -j 0 -x "$skip" .venv/lib/python*/site-packages curate > /dev/null 2>&1 || true
+if ((DEV)) && [[ "${CURATE_BYTECODE:-import}" == import ]]; then
+  # The test set-up compiles what gets imported, not every file: two interpreters (one per
+  # core) import the heavy libraries with bytecode writing on, which writes the .pyc of
+  # exactly the modules they load, and the test session (tests/conftest.py) keeps writing on
+  # for its workers and subprocesses, so whatever else a test imports is compiled once, by
+  # the first process that needs it. CURATE_BYTECODE=all compiles everything as below.
+  import_compile() { env -u PYTHONDONTWRITEBYTECODE .venv/bin/python -c "import $1" 2>/dev/null; }
+  import_compile "torch, onnx, onnxscript, safetensors.torch, scipy.spatial, scipy.optimize, matplotlib.pyplot, PIL.Image" & c1=$!
+  import_compile "open3d, pybullet, coacd, trimesh, mcap, mujoco, gymnasium, ray, jsonschema, websockets, foxglove, pytest, xdist, curate.cli" & c2=$!
+  wait "$c1" || true; wait "$c2" || true
+else
+  skip='/(tests?|SelfTest)/|site-packages/(jedi|pip|setuptools|pybullet_envs|pybullet_examples|IPython|prompt_toolkit)/'
+  skip+='|site-packages/ray/(rllib|data|serve|train|tune|llm|air)/|site-packages/sympy/physics/'
+  skip+='|site-packages/open3d/(_ml3d|examples)/|site-packages/numpy/distutils/'
+  .venv/bin/python -m compileall -q -j 0 -x "$skip" .venv/lib/python*/site-packages curate > /dev/null 2>&1 || true
+fi
 t_compile=$SECONDS
 if [[ -n "$apt_pid" ]]; then
   wait "$apt_pid" || { echo "setup.sh: apt-get install ${need_apt[*]} failed" >&2; exit 1; }

@@ -7,6 +7,7 @@ import fcntl
 import json
 import os
 import statistics
+import sys
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,6 +15,14 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# Bytecode is written during the test session even where the machine sets
+# PYTHONDONTWRITEBYTECODE: the suite starts some 80 interpreters (xdist workers, pool workers,
+# the CLI in subprocesses), and without cached bytecode each would compile every module it
+# imports. setup.sh --dev compiles only what its import of the heavy libraries loads; the
+# rest is compiled once, here, by the first process that imports it (into the venv and the
+# git-ignored __pycache__ folders; .pyc writes are atomic, so parallel workers can share).
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+sys.dont_write_bytecode = False
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("CURATE_SHARED", REPO.parent / "shared")).resolve()
