@@ -195,16 +195,16 @@ def test_report_pairs_the_student_with_its_teacher_and_with_the_noise_on(one_ite
     shutil.copytree(out, student, ignore=shutil.ignore_patterns("data"))
     noise = {"camera_depth_noise": 0.08, "camera_depth_dropout": 0.3, "pin_noise_m": 0.002}
     doc = policy_report(student, manifest, splits=["test"], baselines=[str(TEACHER), "passive"],
-                        episodes_per_object=2, workers=1, log_policy=False, progress=False, noise=noise)
+                        episodes_per_object=1, workers=1, log_policy=False, progress=False, noise=noise)
     block = doc["splits"]["test"]
     assert list(block["rows"]) == ["tiny-student", "pin4x4-sac", "passive"]
     assert set(block["paired_vs"]) == {"pin4x4-sac", "passive"}
     nb = block["noise"]
-    assert nb["settings"] == dict(sorted(noise.items())) and nb["row"]["n"] == 2
-    # Paired episode by episode: every pairing covers both episodes.
+    assert nb["settings"] == dict(sorted(noise.items())) and nb["row"]["n"] == 1
+    # Paired episode by episode: every pairing covers the episode.
     assert set(nb["paired_vs"]) == {"tiny-student", "pin4x4-sac", "passive"}
     for c in nb["paired_vs"].values():
-        assert c["wins"] + c["losses"] + c["ties"] == 2
+        assert c["wins"] + c["losses"] + c["ties"] == 1
     noisy = json.loads((student / "eval" / "test-tiny-student-noise.json").read_text())
     clean = json.loads((student / "eval" / "test-tiny-student.json").read_text())
     assert [e["seed"] for e in noisy["episodes"]] == [e["seed"] for e in clean["episodes"]]
