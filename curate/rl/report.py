@@ -100,7 +100,7 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
             path = out_dir / f"{split.replace(':', '-')}-{label}.json"
             write_table(table, path)
             paths[label] = path
-            rows[label] = {k: table["overall"].get(k) for k in ("n", "S", "S_ci", "Q1", "T", "GwL", "GtL")}
+            rows[label] = _row(table)
             if log_dir is not None:
                 rows[label]["logs"] = str(log_dir)
         paired = {}
@@ -118,6 +118,11 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
     (pdir / "eval.json").write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
     (pdir / "eval.md").write_text(to_markdown(doc))
     return doc
+
+
+def _row(table: dict[str, Any]) -> dict[str, Any]:
+    """A table's overall figures as eval.json keeps them for one row."""
+    return {k: table["overall"].get(k) for k in ("n", "S", "S_ci", "Q1", "T", "GwL", "GtL")}
 
 
 def _noise_block(pol: Any, label: str, manifest: str | Path, split: str, noise: dict[str, float],
@@ -139,7 +144,7 @@ def _noise_block(pol: Any, label: str, manifest: str | Path, split: str, noise: 
     for other in [label, *baselines]:
         paired[other] = compare_tables(path, paths[other])["overall"]
     return {"settings": dict(sorted(noise.items())),
-            "row": {k: table["overall"].get(k) for k in ("n", "S", "S_ci", "Q1", "T", "GwL", "GtL")},
+            "row": _row(table),
             "paired_vs": paired}
 
 
