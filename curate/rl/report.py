@@ -44,7 +44,7 @@ def policy_report(policy: str | Path, manifest: str | Path, *, splits: list[str]
     A baseline may be a policy folder (a camera student's teacher, say): it is loaded and run
     like the policy, and its row and pairing carry the folder's name.
 
-    ``noise``: EnvConfig sensor-noise fields (``curate.sim.env.SIM2REAL_NOISE``, say). The
+    ``noise``: EnvConfig sensor-noise fields (``curate.rl.config.SIM2REAL_NOISE``, say). The
     policy then runs each split a second time with them set, on the same episodes, and the
     split's block gains ``"noise"``: the settings, that row, and its pairing with the noise-free
     policy and with every baseline. The baselines are not re-run: noise only touches the camera
@@ -211,6 +211,12 @@ def _pct(v: Any) -> str:
     return "–" if v is None else f"{v:.1f}"
 
 
+def _paired_line(name: str, c: dict[str, Any]) -> str:
+    """One row of a paired table (``compare_tables``' overall block) in Markdown."""
+    return (f"| {name} | {c['wins']} | {c['losses']} | {c['ties']} | {c['diff']:+.1f} | "
+            f"[{c['diff_ci'][0]:+.1f}, {c['diff_ci'][1]:+.1f}] | {c['p_mcnemar']:.3g} |")
+
+
 def to_markdown(doc: dict[str, Any]) -> str:
     """The eval.json document as Markdown tables, one per split."""
     lines = [f"# {doc['policy']}: evaluation", "",
@@ -228,9 +234,7 @@ def to_markdown(doc: dict[str, Any]) -> str:
                          f"{_pct(r.get('GwL'))} | {_pct(r.get('GtL'))} |")
         lines += ["", f"Paired with {doc['policy']} (wins = the policy held and the baseline dropped):", "",
                   "| baseline | wins | losses | ties | S diff (points) | 95% CI | McNemar p |", "|---|---|---|---|---|---|---|"]
-        for b, c in block["paired_vs"].items():
-            lines.append(f"| {b} | {c['wins']} | {c['losses']} | {c['ties']} | {c['diff']:+.1f} | "
-                         f"[{c['diff_ci'][0]:+.1f}, {c['diff_ci'][1]:+.1f}] | {c['p_mcnemar']:.3g} |")
+        lines += [_paired_line(b, c) for b, c in block["paired_vs"].items()]
         nb = block.get("noise")
         if nb:
             r = nb["row"]
@@ -240,10 +244,8 @@ def to_markdown(doc: dict[str, Any]) -> str:
                       f"{doc['policy']} holds {_pct(r['S'])}% [{_pct(ci[0])}, {_pct(ci[1])}] (n {r['n']}).", "",
                       "| noisy against | wins | losses | ties | S diff (points) | 95% CI | McNemar p |",
                       "|---|---|---|---|---|---|---|"]
-            for b, c in nb["paired_vs"].items():
-                name = f"{b} (noise off)" if b == doc["policy"] else b
-                lines.append(f"| {name} | {c['wins']} | {c['losses']} | {c['ties']} | {c['diff']:+.1f} | "
-                             f"[{c['diff_ci'][0]:+.1f}, {c['diff_ci'][1]:+.1f}] | {c['p_mcnemar']:.3g} |")
+            lines += [_paired_line(f"{b} (noise off)" if b == doc["policy"] else b, c)
+                      for b, c in nb["paired_vs"].items()]
         hb = block.get("height_bands")
         if hb:
             mm = 1000 * hb["limit_m"]
