@@ -7,8 +7,9 @@ asks :func:`ray_actors` for the trainer's rollout workers; the Ray side lives in
 
 The local pool:
 
-Workers are started with ``spawn`` (no inherited PyBullet/OpenMP state) and run one object at
-a time. CoACD runs in its own child process below that, so it cannot take a worker down; if a
+Workers are forked from a preloaded fork server (``tasks.worker_context``: no inherited
+PyBullet/OpenMP state, as with ``spawn``, without each worker importing the libraries again)
+and run one object at a time. CoACD runs in its own child process below that, so it cannot take a worker down; if a
 worker still dies (a segfault in a native library), the pool is rebuilt, the objects that were in
 flight are retried once each on their own, and an object that kills its worker twice is rejected.
 Each worker sends ``(object id, stage)`` on a queue so the progress bar can show what runs.
@@ -17,7 +18,6 @@ Each worker sends ``(object id, stage)`` on a queue so the progress bar can show
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
 import queue
 from collections.abc import Callable, Iterable, Iterator
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from curate.build.tasks import Task, init_with_parent, init_worker, run_task
+from curate.build.tasks import Task, init_with_parent, init_worker, owner, run_task, worker_context
 from curate.config import Recipe
 from curate.errors import CurateError
 
@@ -48,7 +48,7 @@ def run_local(
     on_status: Callable[[int, str, str], None] | None = None,
 ) -> Iterator[tuple[str, dict[str, Any], bool]]:
     """Process ``tasks`` on ``workers`` processes; yields (id, result, cached) as they finish."""
-    ctx = mp.get_context("spawn")
+    ctx = worker_context()
     pending = list(tasks)
     retry_alone: list[Task] = []
     crashed_once: set[str] = set()
@@ -59,7 +59,8 @@ def run_local(
             pending = []
         q = ctx.Queue()
         n = 1 if solo else max(1, min(workers, len(batch)))
-        with ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=init_worker, initargs=(q,)) as ex:
+        with ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=init_worker,
+                                 initargs=(q, owner())) as ex:
             futs: dict[Future, Task] = {ex.submit(run_task, t, recipe, str(store_root)): t for t in batch}
             live = set(futs)
             broken = False
@@ -212,10 +213,11 @@ def map_unordered(
         ray_backend.connect(backend.address, workers)
         yield from ray_backend.map_unordered(fn, items, workers, initializer, initargs)
         return
-    # spawn: a forked child would share the parent's PyBullet and OpenMP state.
-    ctx = mp.get_context("spawn")
+    # From the fork server: a child forked from this process would share its PyBullet and
+    # OpenMP state.
+    ctx = worker_context()
     with ctx.Pool(max(1, min(workers, len(items))), initializer=init_with_parent,
-                  initargs=(initializer, *initargs)) as pool:
+                  initargs=(owner(), initializer, *initargs)) as pool:
         yield from pool.imap_unordered(fn, items)
 
 

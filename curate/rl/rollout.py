@@ -175,7 +175,11 @@ class Runner:
         self.env.close()
 
 
-def _worker_main(spec: WorkerSpec, worker: int, worker_seed: int, tasks: Any, results: Any) -> None:
+def _worker_main(spec: WorkerSpec, worker: int, worker_seed: int, tasks: Any, results: Any,
+                 owner: Any) -> None:
+    from curate.build.tasks import serve
+
+    serve(owner)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     runner = Runner(spec, worker, worker_seed)
     try:
@@ -209,13 +213,14 @@ class RolloutPool:
 
             self._ray = ray_actors(Runner, [(spec, i, worker_seeds[i]) for i in range(n)], backend)
             return
-        import multiprocessing as mp
+        from curate.build.tasks import owner, worker_context
 
-        ctx = mp.get_context("spawn")
+        ctx = worker_context()
         self.tasks = ctx.Queue()
         self.results = ctx.Queue()
-        self.procs = [ctx.Process(target=_worker_main, args=(spec, i, worker_seeds[i], self.tasks, self.results), daemon=True)
-                      for i in range(n)]
+        me = owner()
+        self.procs = [ctx.Process(target=_worker_main, args=(spec, i, worker_seeds[i], self.tasks, self.results, me),
+                                  daemon=True) for i in range(n)]
         for p in self.procs:
             p.start()
 
