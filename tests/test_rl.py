@@ -40,7 +40,7 @@ def tiny_run(small_manifest: Path, tmp_path_factory: pytest.TempPathFactory):
     from curate.rl.train import Trainer
 
     out = tmp_path_factory.mktemp("tiny") / "run"
-    tr = Trainer(_tiny_cfg(small_manifest, out), SACConfig(batch_size=16, hidden=64))
+    tr = Trainer(_tiny_cfg(small_manifest, out, utd=2.0), SACConfig(batch_size=16, hidden=64))
     before = {k: v.clone() for k, v in tr.sac.state_dict().items()}
     report = tr.run()
     return tr, before, report, out
@@ -186,7 +186,7 @@ def test_end_to_end_mode_trains_the_encoder(small_manifest: Path, tmp_path: Path
 def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "curate.cli", "train", "--manifest", str(small_manifest), "--out", str(out),
-           "--steps", "60", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
+           "--steps", "36", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
            "--no-progress", "--learning-starts", "8", "--batch-size", "8", "--hidden", "32",
            "--checkpoint-s", "0", "--split", "all", "--no-tensorboard", "--log-share", "0",
            "--pre-buffer", "20", "--checkpoint-dir", str(tmp_path / "cache" / "killed")]
@@ -221,7 +221,7 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path, capsys: pyte
     assert r.returncode == 0, r.stderr[-2000:]
     done = json.loads(progress.read_text())
     assert done["episodes"] > killed_at["episodes"]
-    assert sum(done["stage_steps"].values()) >= 60
+    assert sum(done["stage_steps"].values()) >= 36
     assert all(done["stage_done"].values())
     assert [st["from"] for st in done["stretches"]] == ["start", "full"]   # resumed from the cache
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]

@@ -132,6 +132,10 @@ def _progress_dict(tr: Any) -> dict[str, Any]:
     return dataclasses.asdict(p)
 
 
+CURVE_EVERY_S = 60.0
+"""Seconds between redraws of curve.png at checkpoints."""
+
+
 def save(tr: Any) -> None:
     """A full checkpoint plus the committed files; atomic at every level."""
     import time
@@ -162,7 +166,10 @@ def save(tr: Any) -> None:
             shutil.rmtree(old, ignore_errors=True)
     save_tensors(_committed_state(tr), tr.out / "resume.safetensors")
     write_json(tr.out / "progress.json", prog)
-    plot_curve(tr)
+    # Drawing the curve costs about 0.3 s (and the matplotlib import on first use), so a run
+    # that checkpoints often redraws it once a minute; the run's end always draws it.
+    if time.monotonic() - getattr(tr, "_curve_drawn", -CURVE_EVERY_S) >= CURVE_EVERY_S:
+        plot_curve(tr)
 
 
 def _apply_progress(tr: Any, d: dict[str, Any]) -> None:
@@ -251,7 +258,11 @@ def load_actor(tr: Any, path: Path) -> None:
 
 def plot_curve(tr: Any) -> None:
     """curve.png: training success (moving mean over 50 episodes) and validation S."""
+    import time
+
     import matplotlib
+
+    tr._curve_drawn = time.monotonic()
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
