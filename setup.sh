@@ -53,9 +53,9 @@ install_locked() {
   # which then installs the package itself while the second is still unpacking.
   local pins small
   pins=$(grep -vE '^(#|$)' "$LOCK")
-  small=$(grep -vE '^(torch|open3d|setuptools|wheel)==' <<<"$pins")
-  { grep -E '^(torch|setuptools|wheel)==' <<<"$pins"; awk 'NR % 2 == 1' <<<"$small"; } > .venv/lock-a.txt
-  { grep -E '^open3d==' <<<"$pins"; awk 'NR % 2 == 0' <<<"$small"; } > .venv/lock-b.txt
+  small=$(grep -vE '^(torch|open3d|setuptools|wheel) @' <<<"$pins")
+  { grep -E '^(torch|setuptools|wheel) @' <<<"$pins"; awk 'NR % 2 == 1' <<<"$small"; } > .venv/lock-a.txt
+  { grep -E '^open3d @' <<<"$pins"; awk 'NR % 2 == 0' <<<"$small"; } > .venv/lock-b.txt
   # --no-build-isolation: setuptools and wheel (pyproject's build requirements) come from the
   # lock, so the editable install resolves nothing either.
   ( quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt \
@@ -77,14 +77,23 @@ if ((LOCK_ONLY)); then
     "$PY" - "$tmp/report.json" "$1" <<'PYEOF'
 import json, sys
 report = json.load(open(sys.argv[1]))
-pins = sorted(f"{i['metadata']['name']}=={i['metadata']['version']}" for i in report["install"]
-              if i["metadata"]["name"] != "curate")
+# Each package as the exact file the resolve chose, with its hash: installing a file by its
+# address skips the index lookup, where pip spends about 0.3 s of CPU per package parsing
+# the registry's page, and pip checks the file against the hash.
+lines = []
+for i in sorted(report["install"], key=lambda i: i["metadata"]["name"].lower()):
+    name, info = i["metadata"]["name"], i["download_info"]
+    if name == "curate":
+        continue
+    sha = info.get("archive_info", {}).get("hashes", {}).get("sha256")
+    lines.append(f"{name} @ {info['url']}" + (f"#sha256={sha}" if sha else ""))
 with open(sys.argv[2], "w") as fh:
-    fh.write("# Written by `bash setup.sh --lock` from a fresh resolve of pyproject.toml: a speed-up\n"
-             "# for setup.sh (no resolver), never a constraint; a pin that cannot be installed falls\n"
-             "# back to the plain resolve.\n")
-    fh.write("\n".join(pins) + "\n")
-print(f"{sys.argv[2]}: {len(pins)} pins")
+    fh.write("# Written by `bash setup.sh --lock`: every package a resolve of pyproject.toml chose, as\n"
+             "# the file to install (address and sha256). A speed-up for setup.sh (no resolver, no\n"
+             "# index), never a constraint: a file that cannot be installed falls back to the plain\n"
+             "# resolve.\n")
+    fh.write("\n".join(lines) + "\n")
+print(f"{sys.argv[2]}: {len(lines)} packages")
 PYEOF
     rm -rf "$tmp"
   }
@@ -119,10 +128,32 @@ if ((DEV)) && [[ "${CURATE_BYTECODE:-import}" == import ]]; then
   # exactly the modules they load, and the test session (tests/conftest.py) keeps writing on
   # for its workers and subprocesses, so whatever else a test imports is compiled once, by
   # the first process that needs it. CURATE_BYTECODE=all compiles everything as below.
-  import_compile() { env -u PYTHONDONTWRITEBYTECODE .venv/bin/python -c "import $1" 2>/dev/null; }
-  import_compile "torch, onnx, onnxscript, safetensors.torch, scipy.spatial, scipy.optimize, matplotlib.pyplot, PIL.Image" & c1=$!
-  import_compile "open3d, pybullet, coacd, trimesh, mcap, mujoco, gymnasium, ray, jsonschema, websockets, foxglove, pytest, xdist, curate.cli" & c2=$!
+  # Each list is imported module by module, so one that fails (open3d, while apt is still
+  # installing libusb) stops nothing after it; what failed is tried again once apt is done.
+  # These imports are also the check that the installed libraries load.
+  import_compile() {  # $1: a name for the failures file, then the modules
+    local name=$1; shift
+    env -u PYTHONDONTWRITEBYTECODE .venv/bin/python - "$@" > ".venv/import-$name.failed" 2>/dev/null <<'PYEOF'
+import importlib, sys
+for m in sys.argv[1:]:
+    try:
+        importlib.import_module(m)
+    except Exception:
+        print(m)
+print("__done__")
+PYEOF
+  }
+  # What failed, or every module of a list whose interpreter died before its end.
+  import_failed() {  # $1: the name, then the modules
+    local f=".venv/import-$1.failed"; shift
+    if grep -qx __done__ "$f" 2>/dev/null; then grep -vx __done__ "$f" || true; else printf '%s\n' "$@"; fi
+  }
+  IMPORTS_A=(torch torch._dynamo onnx onnxscript safetensors.torch scipy.spatial scipy.optimize matplotlib.pyplot PIL.Image)
+  IMPORTS_B=(pybullet coacd trimesh mcap mujoco gymnasium ray jsonschema websockets foxglove pytest xdist curate.cli open3d)
+  import_compile a "${IMPORTS_A[@]}" & c1=$!
+  import_compile b "${IMPORTS_B[@]}" & c2=$!
   wait "$c1" || true; wait "$c2" || true
+  IMPORTED=1
 else
   skip='/(tests?|SelfTest)/|site-packages/(jedi|pip|setuptools|pybullet_envs|pybullet_examples|IPython|prompt_toolkit)/'
   skip+='|site-packages/ray/(rllib|data|serve|train|tune|llm|air)/|site-packages/sympy/physics/'
@@ -133,6 +164,16 @@ t_compile=$SECONDS
 if [[ -n "$apt_pid" ]]; then
   wait "$apt_pid" || { echo "setup.sh: apt-get install ${need_apt[*]} failed" >&2; exit 1; }
 fi
-.venv/bin/python -c "import open3d, pybullet, coacd, torch, trimesh, mcap, mujoco" 2>/dev/null \
-  || { echo "setup.sh: an installed dependency failed to import" >&2; exit 1; }
+if ((${IMPORTED:-0})); then
+  failed=$(import_failed a "${IMPORTS_A[@]}"; import_failed b "${IMPORTS_B[@]}")
+  if [[ -n "$failed" ]]; then
+    # shellcheck disable=SC2086  # one module name per word
+    import_compile retry $failed || true
+    failed=$(import_failed retry $failed)
+  fi
+  [[ -z "$failed" ]] || { echo "setup.sh: installed modules failed to import: $(echo $failed)" >&2; exit 1; }
+else
+  .venv/bin/python -c "import open3d, pybullet, coacd, torch, trimesh, mcap, mujoco" 2>/dev/null \
+    || { echo "setup.sh: an installed dependency failed to import" >&2; exit 1; }
+fi
 echo "setup.sh: ready (.venv) in ${SECONDS} s (packages ${t_pip} s, bytecode $((t_compile - t_pip)) s)"
