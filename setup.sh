@@ -148,8 +148,12 @@ PYEOF
     local f=".venv/import-$1.failed"; shift
     if grep -qx __done__ "$f" 2>/dev/null; then grep -vx __done__ "$f" || true; else printf '%s\n' "$@"; fi
   }
-  IMPORTS_A=(torch torch._dynamo onnx onnxscript safetensors.torch scipy.spatial scipy.optimize matplotlib.pyplot PIL.Image)
-  IMPORTS_B=(pybullet coacd trimesh mcap mujoco gymnasium ray jsonschema websockets foxglove pytest xdist curate.cli open3d)
+  # Balanced by their compile-and-import time, measured one after the other on a fresh venv:
+  # torch 7.6 s and torch._dynamo (which the first torch.optim optimizer imports) 8.6 s, against
+  # 16.5 s for the rest together; nothing in the second list imports torch.
+  IMPORTS_A=(torch torch._dynamo safetensors.torch)
+  IMPORTS_B=(onnx onnxscript scipy.spatial scipy.optimize matplotlib.pyplot PIL.Image pybullet coacd trimesh mcap
+             mujoco gymnasium ray jsonschema websockets foxglove pytest xdist curate.cli open3d)
   import_compile a "${IMPORTS_A[@]}" & c1=$!
   import_compile b "${IMPORTS_B[@]}" & c2=$!
   wait "$c1" || true; wait "$c2" || true

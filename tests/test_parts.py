@@ -235,6 +235,20 @@ def test_sigterm_on_map_unordered_leaves_no_worker():
     assert not left, f"{len(left)} of {len(kids)} pool processes outlived the SIGTERM'd parent"
 
 
+def test_pool_workers_take_the_owners_environment_of_now(monkeypatch):
+    """Workers fork from a server that keeps the environment of its own start; each must
+    still see what the owner's ``os.environ`` holds when the pool starts, as a spawned one did."""
+    from curate.build.backends import map_unordered
+
+    monkeypatch.setenv("CURATE_POOL_PROBE", "before")
+    assert list(map_unordered(os.getenv, ["CURATE_POOL_PROBE"], 1)) == ["before"]   # the server runs now
+    monkeypatch.setenv("CURATE_POOL_PROBE", "after")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    # The owner's variables as they are now, its removals included.
+    got = list(map_unordered(os.getenv, ["CURATE_POOL_PROBE", "OMP_NUM_THREADS"], 2))
+    assert sorted(got, key=str) == sorted(["after", None], key=str)
+
+
 def test_fragments_of_an_open_mesh_are_measured_by_area():
     box = trimesh.creation.box(extents=(0.03, 0.02, 0.01))
     body = trimesh.Trimesh(box.vertices, box.faces[1:], process=False)  # one triangle missing
