@@ -42,9 +42,11 @@ PIP=(.venv/bin/python -m pip install -q --no-compile --disable-pip-version-check
 # which reads the metadata of hundreds of local wheels, and two pip processes share the pins,
 # because one pip works on one package at a time and leaves the other core idle. Measured back
 # to back on a fresh venv here: 171.6 s for the plain resolve, 113.5 s with the locks
-# (setup.sh --dev, whole). Anything the pins do not cover (a stale lock, another registry)
-# falls through to the plain resolve below, so the lock only makes the set-up faster, never
-# different.
+# (setup.sh --dev, whole). Each pin names its file (address and sha256), so pip reads no
+# index page either: one half's 67 small packages took 34.1 s with name==version pins and
+# 15.4 s by address, and the packages phase of two fresh clones 62 s, then 41 s. Anything the
+# pins do not cover (a stale lock, another registry, a file gone) falls through to the plain
+# resolve below, so the lock only makes the set-up faster, never different.
 install_locked() {
   [[ -f "$LOCK" ]] || return 1
   # pip spends about 0.3 s per requirement finding it before it unpacks anything, so the
