@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import io
 import json
 import os
 import statistics
+import subprocess
 import sys
 from collections import defaultdict
 from collections.abc import Iterator
@@ -69,6 +71,18 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
             old = {}
         old.update({k: round(v, 2) for k, v in _file_seconds.items()})
         DURATIONS.write_text(json.dumps(dict(sorted(old.items())), indent=1) + "\n")
+
+
+def run_cli(args: list[str]) -> subprocess.CompletedProcess:
+    """``curate ARGS`` in this process, its stdout and stderr captured: the same CLI as in a
+    subprocess, without an interpreter start-up (and a fork server's) per call. For the
+    runs a test does not kill."""
+    from curate.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(args)
+    return subprocess.CompletedProcess(["curate", *args], rc, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="session")

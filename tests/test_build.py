@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import write_primitives
+from conftest import run_cli, write_primitives
 
 from curate.build.recipe import build, recipe_for_sources
 from curate.build.store import Store, object_key
@@ -176,8 +176,11 @@ def test_killed_build_resumes_to_identical_bytes(tmp_path):
     cmd = [sys.executable, "-m", "curate.cli", "build", str(recipe), "--no-progress"]
 
     ref_dir = tmp_path / "ref"
-    subprocess.run([*cmd, "--out", str(ref_dir / "m.manifest.json"), "--store", str(ref_dir / "store"),
-                    "--workers", "2"], check=True, env=env, capture_output=True)
+    # The uninterrupted reference and the resume run in this process (run_cli); only the
+    # killed build needs an interpreter of its own.
+    ref = run_cli([*cmd[3:], "--out", str(ref_dir / "m.manifest.json"), "--store", str(ref_dir / "store"),
+                   "--workers", "2"])
+    assert ref.returncode == 0, ref.stderr[-3000:]
 
     run_dir = tmp_path / "run"
     store = run_dir / "store"
@@ -198,8 +201,8 @@ def test_killed_build_resumes_to_identical_bytes(tmp_path):
     n_done = len(list((store / "objects").glob("*/*/result.json")))
     assert 2 <= n_done < 6
 
-    out = subprocess.run([*cmd, "--out", str(run_dir / "m.manifest.json"), "--store", str(store),
-                          "--workers", "1"], check=True, env=env, capture_output=True, text=True)
+    out = run_cli([*cmd[3:], "--out", str(run_dir / "m.manifest.json"), "--store", str(store), "--workers", "1"])
+    assert out.returncode == 0, out.stderr[-3000:]
     assert f"{n_done} cached" in out.stdout
     assert (run_dir / "m.manifest.json").read_bytes() == (ref_dir / "m.manifest.json").read_bytes()
 

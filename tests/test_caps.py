@@ -39,14 +39,18 @@ def _folder(tmp: Path) -> Path:
 
 
 def _build(tmp: Path, src: Path, extra: str, env: dict | None = None) -> tuple[dict, Path]:
+    """``curate build`` in this process (its pool workers take this environment, ``env``
+    included, and pass it to their CoACD children), with one worker."""
+    from unittest import mock
+
+    from curate.cli import main
+
     recipe = tmp / "caps.toml"
     recipe.write_text(f'name = "caps"\n[[sources]]\nkind = "folder"\npath = "{src}"\n{extra}')
     out, store = tmp / "out" / "caps.manifest.json", tmp / "store"
-    proc = subprocess.run([sys.executable, "-m", "curate.cli", "build", str(recipe), "--out", str(out),
-                           "--store", str(store), "--workers", "1", "--no-progress"],
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    with mock.patch.dict(os.environ, env or {}):
+        rc = main(["build", str(recipe), "--out", str(out), "--store", str(store), "--workers", "1", "--no-progress"])
+    assert rc == 0
     return json.loads(out.read_bytes()), store
 
 

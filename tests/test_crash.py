@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from conftest import write_primitives
+from conftest import run_cli, write_primitives
 
 from curate.build.store import Store
 
@@ -51,7 +51,9 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def _run(cmd: list[str]) -> subprocess.CompletedProcess:
-    proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
+    """A build that is not killed runs in this process (``run_cli``)."""
+    assert cmd[:3] == [sys.executable, "-m", "curate.cli"]
+    proc = run_cli(cmd[3:])
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 

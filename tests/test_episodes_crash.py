@@ -16,6 +16,7 @@ import numpy as np
 import orjson
 import pytest
 import trimesh
+from conftest import run_cli
 from simkit import primitive_manifest
 
 from curate.episodes.reader import expand_logs, read_episode
@@ -181,8 +182,7 @@ def test_a_killed_eval_leaves_logs_that_recover(tmp_path):
         assert len(files) >= 3
         for f in files:
             out = tmp_path / "fixed" / f.name
-            rc = subprocess.run([*CURATE, "logs", "recover", str(f), "--out", str(out)],
-                                env=env, capture_output=True, text=True)
+            rc = run_cli(["logs", "recover", str(f), "--out", str(out)])   # in this process
             assert rc.returncode == 0, rc.stderr
             ep = read_episode(out)
             if "complete" in rc.stdout and "truncated" not in rc.stdout:
