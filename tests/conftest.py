@@ -41,9 +41,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Heaviest files first. Under ``--dist loadfile`` the workers take whole files in
-    collection order, so a heavy file reached last runs alone on one core while the other
-    idles; longest-first keeps the tail short. Within a file the order is unchanged."""
+    """Heaviest files first, in collection order. Under ``--dist loadfile`` xdist then hands
+    the files out by their number of tests (its default loadscope reorder), so this order
+    decides only among files with as many tests, unless ``--no-loadscope-reorder`` is given.
+    That forced order measured slower here (pyproject.toml says why). Within a file the order
+    is unchanged."""
     try:
         weights = json.loads(DURATIONS.read_text())
     except (OSError, ValueError):

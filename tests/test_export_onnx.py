@@ -10,10 +10,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-import onnx
 import pytest
 import torch
-from onnx.reference import ReferenceEvaluator
 
 from curate.errors import CurateError
 from curate.rl.config import StudentConfig
@@ -38,6 +36,8 @@ def _student_folder(folder: Path, rgb: bool = False, seed: int = 0) -> Path:
 
 
 def _compare(model_path: Path, net, batch: int, seed: int) -> float:
+    from onnx.reference import ReferenceEvaluator
+
     """Largest |ONNX - torch| over raw and action on ``batch`` random observations."""
     from curate.export.onnx import example_inputs, torch_outputs
 
@@ -60,7 +60,12 @@ def exported(tmp_path_factory):
     return folder, out
 
 
+# onnx is imported by the tests that use it, not at collection: the xdist worker that runs
+# no test of this file never loads it.
 def test_exported_graph_matches_the_torch_student(exported, capsys):
+    import onnx
+    from onnx.reference import ReferenceEvaluator
+
     from curate.export.onnx import METADATA_KEY, sidecar_path
     from curate.rl.student import load_student
 
@@ -106,6 +111,8 @@ def test_exported_graph_matches_the_torch_student(exported, capsys):
 
 
 def test_an_rgb_student_takes_the_colour_image_as_uint8(tmp_path):
+    import onnx
+
     from curate.export.onnx import export_onnx
     from curate.rl.student import load_student
 

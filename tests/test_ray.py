@@ -6,6 +6,7 @@ One local Ray instance (2 CPUs) serves the whole module: starting Ray takes seve
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -17,12 +18,16 @@ from curate.build.backends import Backend
 from curate.cli import main
 from curate.errors import CurateError
 
-ray = pytest.importorskip("ray")
+# Checked without importing ray: the xdist worker that runs no test of this file never loads it.
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                                reason="ray is not installed (the curate[ray] extra)")
 
 
 @pytest.fixture(scope="module")
 def ray_cluster():
     """A local Ray instance with 2 CPUs, shared by every test here."""
+    import ray
+
     if ray.is_initialized():
         ray.shutdown()
     # Workers at the test's niceness, not Ray's default +15 (starved on a busy machine).
@@ -76,6 +81,8 @@ def _die_on_box(task, recipe, store_root, tools):
 
 def test_ray_object_that_kills_its_worker_twice_is_rejected(ray_cluster, tmp_path: Path, monkeypatch):
     import sys
+
+    import ray
 
     from curate.build import ray_backend
     from curate.build.recipe import build
