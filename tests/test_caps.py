@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from conftest import run_cli
 
 from curate.build.caps import HARD_EXIT_CODE, ObjectTimeout, memory_cap, time_cap
 from curate.build.store import Store
@@ -39,18 +40,17 @@ def _folder(tmp: Path) -> Path:
 
 
 def _build(tmp: Path, src: Path, extra: str, env: dict | None = None) -> tuple[dict, Path]:
-    """``curate build`` in this process (its pool workers take this environment, ``env``
-    included, and pass it to their CoACD children), with one worker."""
+    """``curate build`` in this process (``run_cli``) with one worker; its pool workers take
+    this environment, ``env`` included, and pass it to their CoACD children."""
     from unittest import mock
-
-    from curate.cli import main
 
     recipe = tmp / "caps.toml"
     recipe.write_text(f'name = "caps"\n[[sources]]\nkind = "folder"\npath = "{src}"\n{extra}')
     out, store = tmp / "out" / "caps.manifest.json", tmp / "store"
     with mock.patch.dict(os.environ, env or {}):
-        rc = main(["build", str(recipe), "--out", str(out), "--store", str(store), "--workers", "1", "--no-progress"])
-    assert rc == 0
+        proc = run_cli(["build", str(recipe), "--out", str(out), "--store", str(store), "--workers", "1",
+                        "--no-progress"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out.read_bytes()), store
 
 

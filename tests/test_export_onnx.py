@@ -36,9 +36,9 @@ def _student_folder(folder: Path, rgb: bool = False, seed: int = 0) -> Path:
 
 
 def _compare(model_path: Path, net, batch: int, seed: int) -> float:
+    """Largest |ONNX - torch| over raw and action on ``batch`` random observations."""
     from onnx.reference import ReferenceEvaluator
 
-    """Largest |ONNX - torch| over raw and action on ``batch`` random observations."""
     from curate.export.onnx import example_inputs, torch_outputs
 
     feeds = {k: v.numpy() for k, v in example_inputs(net, batch, seed).items()}
