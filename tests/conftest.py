@@ -13,6 +13,7 @@ import sys
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -85,6 +86,78 @@ def run_cli(args: list[str]) -> subprocess.CompletedProcess:
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         rc = main(args)
     return subprocess.CompletedProcess(["curate", *args], rc, out.getvalue(), err.getvalue())
+
+
+def start_cli(args: list[str], stderr: Path) -> Any:
+    """``curate ARGS`` in a child process that a test may kill: a ``multiprocessing.Process``,
+    already started, whose exit code is the CLI's; its stderr goes to the file ``stderr``.
+
+    The child is forked from this test process, so it starts with everything this process
+    has imported (torch, ``torch._dynamo``, pybullet, the env, the trainer): a fresh
+    interpreter spends some 10 s of CPU on those imports before the CLI does anything. It
+    inherits no OpenMP pool (this session runs with one OpenMP thread, set above before
+    torch loads) and dies with this process. ``subprocess`` stays the way to test the
+    ``curate`` entry point itself, a process group, or a fresh interpreter's start.
+    """
+    import multiprocessing as mp
+
+    proc = mp.get_context("fork").Process(target=_cli_child, args=(list(args), str(stderr)), daemon=True)
+    proc.start()
+    return proc
+
+
+def _cli_child(args: list[str], stderr: str) -> None:
+    """The body of :func:`start_cli`'s child."""
+    from curate.build.tasks import die_with_parent
+
+    die_with_parent()
+    fd = os.open(stderr, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stderr = open(2, "w", closefd=False)  # noqa: SIM115 - fd 2 lives as long as the process
+    from curate.cli import main
+
+    sys.exit(main(args))
+
+
+KILL_STARTS = ["fork", pytest.param("subprocess", marks=pytest.mark.slow)]
+"""How a killed run starts: forked from the test process by default; as a fresh interpreter
+(the same checks, some 10 s of imports dearer per start) with ``-m slow``."""
+
+
+class Killable:
+    """A ``curate`` run a test kills: a subprocess (a fresh interpreter), or a child forked
+    from this process (``conftest.start_cli``: the same CLI without the start-up's imports)."""
+
+    def __init__(self, start: str, args: list[str], tmp_path: Path):
+        self.start, self.args, self.err = start, args, tmp_path / f"stderr-{start}.txt"
+        if start == "subprocess":
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}
+            with self.err.open("w") as err:
+                self.proc = subprocess.Popen([sys.executable, "-m", "curate.cli", *args], cwd=REPO, env=env,
+                                             stdout=subprocess.DEVNULL, stderr=err)
+        else:
+            self.proc = start_cli(args, self.err)
+
+    def alive(self) -> bool:
+        return (self.proc.poll() if self.start == "subprocess" else self.proc.exitcode) is None
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait() if self.start == "subprocess" else self.proc.join()
+
+    def failure(self, what: str) -> str:
+        return f"{what}: {self.err.read_text()[-2000:]}"
+
+    def resume(self) -> subprocess.CompletedProcess:
+        """The same command with ``--resume``, run to its end: in a subprocess again, or in
+        this process (``conftest.run_cli``)."""
+        args = [*self.args, "--resume"]
+        if self.start == "subprocess":
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}
+            return subprocess.run([sys.executable, "-m", "curate.cli", *args], cwd=REPO, env=env,
+                                  capture_output=True, text=True, timeout=600)
+        return run_cli(args)
 
 
 @pytest.fixture(scope="session")

@@ -3,23 +3,19 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import KILL_STARTS, Killable
 
 from curate.rl.ablations import ABLATIONS, RewardWeights, step_rewards
 from curate.rl.buffers import MixedSampler, ObjectTable, ReplayBuffer, bytes_per_transition
 from curate.rl.networks import Actor, ObsLayout
 from curate.rl.sac import vector_targets
 
-REPO = Path(__file__).resolve().parent.parent
 torch.set_num_threads(1)
 
 
@@ -183,15 +179,16 @@ def test_end_to_end_mode_trains_the_encoder(small_manifest: Path, tmp_path: Path
     assert pol.encoder is not None
 
 
-def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+@pytest.mark.parametrize("start", KILL_STARTS)
+def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                              start: str):
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "curate.cli", "train", "--manifest", str(small_manifest), "--out", str(out),
-           "--steps", "36", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
-           "--no-progress", "--learning-starts", "8", "--batch-size", "8", "--hidden", "32",
-           "--checkpoint-s", "0", "--split", "all", "--no-tensorboard", "--log-share", "0",
-           "--pre-buffer", "20", "--checkpoint-dir", str(tmp_path / "cache" / "killed")]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    args = ["train", "--manifest", str(small_manifest), "--out", str(out),
+            "--steps", "36", "--workers", "0", "--warm-start", "none", "--val-split", "", "--no-final-eval",
+            "--no-progress", "--learning-starts", "8", "--batch-size", "8", "--hidden", "32",
+            "--checkpoint-s", "0", "--split", "all", "--no-tensorboard", "--log-share", "0",
+            "--pre-buffer", "20", "--checkpoint-dir", str(tmp_path / "cache" / "killed")]
+    run = Killable(start, args, tmp_path)
     deadline = time.time() + 300
     progress = out / "progress.json"
     while time.time() < deadline:
@@ -202,11 +199,10 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path, capsys: pyte
                 steps = 0
             if steps >= 12:
                 break
-        if proc.poll() is not None:
-            pytest.fail(f"training exited early: {proc.stderr.read().decode()[-2000:]}")
+        if not run.alive():
+            pytest.fail(run.failure("training exited early"))
         time.sleep(0.2)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    run.kill()
     killed_at = json.loads(progress.read_text())
     # The full checkpoint lives outside the run folder, where --checkpoint-dir put it.
     assert (tmp_path / "cache" / "killed" / "LATEST").is_file() and not (out / "checkpoint").exists()
@@ -215,9 +211,9 @@ def test_resume_after_sigkill(small_manifest: Path, tmp_path: Path, capsys: pyte
     from curate.cli import main
 
     capsys.readouterr()
-    assert main(cmd[3:]) == 2 and "--resume" in capsys.readouterr().err
+    assert main(args) == 2 and "--resume" in capsys.readouterr().err
     assert json.loads(progress.read_text()) == killed_at
-    r = subprocess.run(cmd + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    r = run.resume()
     assert r.returncode == 0, r.stderr[-2000:]
     done = json.loads(progress.read_text())
     assert done["episodes"] > killed_at["episodes"]

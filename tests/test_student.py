@@ -7,11 +7,7 @@ episodes."""
 from __future__ import annotations
 
 import json
-import os
 import pickle
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,6 +15,7 @@ import numpy as np
 import pytest
 import simkit
 import torch
+from conftest import KILL_STARTS, Killable
 
 from curate.errors import CurateError
 from curate.rl.config import StudentConfig
@@ -28,7 +25,7 @@ REPO = Path(__file__).resolve().parent.parent
 TEACHER = REPO / "policies" / "pin4x4-sac"
 CAMERA = {"camera_width": 32, "camera_height": 20}
 ARCH = {"channels": [8, 16], "hidden": 32}
-# The same run as a DAggerConfig and as flags: the killed-and-resumed subprocess must give
+# The same run as a DAggerConfig and as flags: the killed-and-resumed run must give
 # the bytes of the uninterrupted in-process run.
 RUN = {"episodes_per_iteration": 2, "episodes_per_shard": 1, "epochs": 8, "batch_size": 8}
 torch.set_num_threads(1)
@@ -131,18 +128,18 @@ def test_registry_loads_a_student_and_eval_runs_it_in_student_mode(one_iteration
     assert len(list((tmp_path / "logs").glob("*.mcap"))) == 1           # logs the state from info
 
 
-def test_resume_after_sigkill(one_iteration, manifest, tmp_path, capsys):
+@pytest.mark.parametrize("start", KILL_STARTS)
+def test_resume_after_sigkill(one_iteration, manifest, tmp_path, capsys, start):
     from curate.rl.checkpoint import load_tensors
 
     _, _, ref = one_iteration
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "curate.cli", "train-student", "--teacher", str(TEACHER),
-           "--manifest", str(manifest), "--out", str(out), "--iterations", "2",
-           "--episodes-per-iteration", "2", "--episodes-per-shard", "1", "--epochs", "8", "--batch-size", "8",
-           "--beta-schedule", "linear:1.0:0.0", "--channels", "8", "16", "--hidden", "32",
-           "--camera-width", "32", "--camera-height", "20", "--no-progress"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    args = ["train-student", "--teacher", str(TEACHER),
+            "--manifest", str(manifest), "--out", str(out), "--iterations", "2",
+            "--episodes-per-iteration", "2", "--episodes-per-shard", "1", "--epochs", "8", "--batch-size", "8",
+            "--beta-schedule", "linear:1.0:0.0", "--channels", "8", "16", "--hidden", "32",
+            "--camera-width", "32", "--camera-height", "20", "--no-progress"]
+    run = Killable(start, args, tmp_path)
     progress = out / "progress.json"
     deadline = time.time() + 300
     while time.time() < deadline:
@@ -151,11 +148,10 @@ def test_resume_after_sigkill(one_iteration, manifest, tmp_path, capsys):
                 break
         except (OSError, json.JSONDecodeError, KeyError):
             pass
-        if proc.poll() is not None:
-            pytest.fail(f"train-student exited early: {proc.stderr.read().decode()[-2000:]}")
+        if not run.alive():
+            pytest.fail(run.failure("train-student exited early"))
         time.sleep(0.1)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    run.kill()
     killed = json.loads(progress.read_text())
     assert killed["shards"] and len(killed["iterations"]) < 2
     # Without --resume the folder is refused, never overwritten (in-process: same answer as the
@@ -163,9 +159,9 @@ def test_resume_after_sigkill(one_iteration, manifest, tmp_path, capsys):
     from curate.cli import main
 
     capsys.readouterr()
-    assert main(cmd[3:]) == 2 and "--resume" in capsys.readouterr().err
+    assert main(args) == 2 and "--resume" in capsys.readouterr().err
     assert json.loads(progress.read_text()) == killed
-    r = subprocess.run(cmd + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    r = run.resume()
     assert r.returncode == 0, r.stderr[-2000:]
     done = json.loads(progress.read_text())
     keys = [(s["iteration"], s["chunk"]) for s in done["shards"]]
