@@ -51,23 +51,27 @@ install_locked() {
   [[ -f "$LOCK" ]] || return 1
   # pip spends about 0.3 s per requirement finding it before it unpacks anything, so the
   # halves alternate line by line (each gets half of the small packages) and the two largest
-  # wheels, torch and open3d, go one to each. The build requirements go in the first half,
-  # which then installs the package itself while the second is still unpacking.
+  # wheels, torch and open3d, go one to each. The build requirements (setuptools, wheel) go
+  # first, alone, so that the package itself installs beside the two halves, on whichever
+  # core frees first: behind the first half it was the last to finish (48.5 s against 41.7 s
+  # for the second, on a fresh venv).
   local pins small
   pins=$(grep -vE '^(#|$)' "$LOCK")
-  small=$(grep -vE '^(torch|open3d|setuptools|wheel) @' <<<"$pins")
-  { grep -E '^(torch|setuptools|wheel) @' <<<"$pins"; awk 'NR % 2 == 1' <<<"$small"; } > .venv/lock-a.txt
-  { grep -E '^open3d @' <<<"$pins"; awk 'NR % 2 == 0' <<<"$small"; } > .venv/lock-b.txt
+  small=$(grep -vE '^(torch|open3d|open3d-cpu|setuptools|wheel) @' <<<"$pins")
+  grep -E '^(setuptools|wheel) @' <<<"$pins" > .venv/lock-build.txt
+  { grep -E '^torch @' <<<"$pins"; awk 'NR % 2 == 1' <<<"$small"; } > .venv/lock-a.txt
+  { grep -E '^open3d(-cpu)? @' <<<"$pins"; awk 'NR % 2 == 0' <<<"$small"; } > .venv/lock-b.txt
+  quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-build.txt || return 1
   # --no-build-isolation: setuptools and wheel (pyproject's build requirements) come from the
   # lock, so the editable install resolves nothing either.
-  ( quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt \
-      && quiet_pip "${PIP[@]}" --no-deps --no-build-isolation -e . ) & local a=$!
+  quiet_pip "${PIP[@]}" --no-deps --no-build-isolation -e . & local e=$!
+  quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt & local a=$!
   quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-b.txt & local b=$!
-  local ra=0 rb=0
-  wait "$a" || ra=$?
-  wait "$b" || rb=$?
-  ((ra == 0 && rb == 0)) || return 1
-  .venv/bin/python -m pip check > /dev/null
+  local r=0
+  wait "$e" || r=1
+  wait "$a" || r=1
+  wait "$b" || r=1
+  return "$r"
 }
 
 if ((LOCK_ONLY)); then
@@ -104,14 +108,30 @@ PYEOF
 fi
 
 [[ -x .venv/bin/python ]] || "$PY" -m venv .venv
+# A venv made before the switch to open3d's CPU-only build holds the default wheel, which
+# owns the same files: both go, before anything is installed, and the lock puts the CPU one
+# back (uninstalling one afterwards would delete the other's files).
+if [[ "$(uname -sm)" == "Linux x86_64" ]] && compgen -G ".venv/lib/python*/site-packages/open3d-*.dist-info" > /dev/null; then
+  old=(open3d)
+  compgen -G ".venv/lib/python*/site-packages/open3d_cpu-*.dist-info" > /dev/null && old+=(open3d-cpu)
+  quiet_pip .venv/bin/python -m pip uninstall -y -q "${old[@]}"
+fi
 # Both paths pin torch to the CPU build on this machine's disk (the lock, or torch first in the
 # plain resolve): a looser request would pull CUDA.
 # --no-compile, then compileall on every core: pip compiles the bytecode of torch, ray and
 # open3d one file at a time. The bytecode must exist before the tests run: with
 # PYTHONDONTWRITEBYTECODE set (as on these machines) Python would compile on every import.
-if ! install_locked; then
+plain_resolve() {
   quiet_pip "${PIP[@]}" "torch==2.13.0"
   quiet_pip "${PIP[@]}" -e ".$EXTRAS"
+}
+check_pid=""
+if [[ -z "${CURATE_SETUP_MENDED:-}" ]] && install_locked; then
+  # Whether the pins fit together and fit pyproject.toml: checked beside the bytecode step
+  # below (it takes some 3-6 s), and acted on after it.
+  .venv/bin/python -m pip check > .venv/pip-check.txt 2>&1 & check_pid=$!
+else
+  plain_resolve
 fi
 # Left out: the packages' own test suites, and what no process of the test suite imported (a
 # census: every interpreter of a full pytest run, spawned workers and CLI subprocesses
@@ -167,6 +187,13 @@ else
   .venv/bin/python -m compileall -q -j 0 -x "$skip" .venv/lib/python*/site-packages curate > /dev/null 2>&1 || true
 fi
 t_compile=$SECONDS
+if [[ -n "$check_pid" ]] && ! wait "$check_pid"; then
+  # A stale lock: the set-up starts over without the pins, on the plain resolve, which mends
+  # what they got wrong (apt is waited for first, so that two never run at once).
+  echo "setup.sh: the installed pins do not fit together ($(head -1 .venv/pip-check.txt)); resolving pyproject.toml" >&2
+  [[ -z "$apt_pid" ]] || wait "$apt_pid" || true
+  CURATE_SETUP_MENDED=1 exec bash "$PWD/$(basename "$0")" "$@"
+fi
 if [[ -n "$apt_pid" ]]; then
   wait "$apt_pid" || { echo "setup.sh: apt-get install ${need_apt[*]} failed" >&2; exit 1; }
 fi

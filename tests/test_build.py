@@ -30,6 +30,27 @@ def test_object_key_changes_with_inputs():
     assert base != object_key(["a"], {"x": 1}, 8)
 
 
+def test_open3d_version_comes_from_either_distribution(monkeypatch):
+    """open3d's CPU-only build (``open3d-cpu``, what setup.sh installs on Linux x86_64) and
+    the default wheel give the same ``tool_versions``, so the same store keys."""
+    from importlib import metadata
+
+    from curate.build.store import tool_versions
+
+    installed = {"open3d-cpu": "0.20.0", "trimesh": "4.0"}
+
+    def version(dist: str) -> str:
+        if dist not in installed:
+            raise metadata.PackageNotFoundError(dist)
+        return installed[dist]
+
+    monkeypatch.setattr(metadata, "version", version)
+    assert tool_versions.__wrapped__()["open3d"] == "0.20.0"
+    installed["open3d"] = installed.pop("open3d-cpu")
+    v = tool_versions.__wrapped__()
+    assert v["open3d"] == "0.20.0" and v["trimesh"] == "4.0" and v["coacd"] == "absent"
+
+
 def test_store_commit_is_atomic(tmp_path):
     st = Store(tmp_path / "s")
     assert st.get("ab" * 32) is None

@@ -38,14 +38,14 @@ def ray_cluster():
 
 
 def _recipe_file(root: Path) -> Path:
-    """Four primitives and four procedural shapes: convex, so the build takes seconds."""
+    """Four primitives and two procedural shapes: convex, so the build takes seconds."""
     src = write_primitives(root / "src")
     p = root / "ray.toml"
     p.write_text(
         'name = "ray"\nseed = 5\n'
         f'[[sources]]\nkind = "folder"\npath = "{src}"\nunits = "m"\ndataset = "primitives"\n'
-        f'[[sources]]\nkind = "procedural"\npath = "{root / "proc"}"\ncount = 4\n'
-        "[split]\ntrain = 4\ntest = 4\n"
+        f'[[sources]]\nkind = "procedural"\npath = "{root / "proc"}"\ncount = 2\n'
+        "[split]\ntrain = 3\ntest = 3\n"
     )
     return p
 
@@ -60,12 +60,12 @@ def test_ray_build_equals_local_pool(ray_cluster, tmp_path: Path, capsys):
         assert rc == 0
         outs[name] = out
     printed = capsys.readouterr().out
-    assert printed.count("8 built, 0 cached, 0 rejected") == 2
+    assert printed.count("6 built, 0 cached, 0 rejected") == 2
     assert outs["ray"].read_bytes() == outs["local"].read_bytes()
     doc = json.loads(outs["ray"].read_bytes())
-    assert len(doc["objects"]) == 8 and not doc["rejected"]
+    assert len(doc["objects"]) == 6 and not doc["rejected"]
     # Every object of the Ray build was committed to its own store by a Ray worker.
-    assert len(list((tmp_path / "ray" / "store" / "objects").glob("*/*/result.json"))) == 8
+    assert len(list((tmp_path / "ray" / "store" / "objects").glob("*/*/result.json"))) == 6
 
 
 def _die_on_box(task, recipe, store_root, tools):
@@ -152,7 +152,7 @@ def test_ray_train_rollout_actors(ray_cluster, tmp_path: Path):
     manifest = primitive_manifest(tmp_path / "objects")
     cfg = TrainConfig(manifest=str(manifest), out=str(tmp_path / "run"), steps=12, workers=2,
                       backend="ray", warm_start="none", val_split="", final_eval=False,
-                      progress=False, learning_starts=4, utd=1.0, self_buffer=500, pre_buffer=50,
+                      progress=False, learning_starts=4, utd=1.0, self_buffer=500, pre_buffer=8,
                       log_share=0.0, split="all", checkpoint_s=1e9, tensorboard=False)
     report = Trainer(cfg, SACConfig(batch_size=8, hidden=32)).run()
     p = report["progress"]

@@ -43,6 +43,10 @@ def default_store() -> Path:
     return (Path(cache) / "curate" / "store").resolve()
 
 
+DISTRIBUTIONS = {"open3d": ("open3d", "open3d-cpu")}
+"""The distributions that install a tool's module, where there are several."""
+
+
 @lru_cache(maxsize=1)
 def tool_versions() -> dict[str, str]:
     """Versions of everything that shapes an object; part of every key and of the manifest."""
@@ -51,11 +55,16 @@ def tool_versions() -> dict[str, str]:
     import curate
 
     out = {"curate": curate.__version__, "pipeline": curate.PIPELINE_VERSION}
-    for dist in ("trimesh", "open3d", "coacd", "pybullet", "manifold3d", "numpy", "scipy"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "absent"
+    for name in ("trimesh", "open3d", "coacd", "pybullet", "manifold3d", "numpy", "scipy"):
+        out[name] = "absent"
+        # open3d's CPU-only build is another distribution of the same module and version
+        # (pyproject.toml); its objects come out byte-identical, so it shares the key.
+        for dist in DISTRIBUTIONS.get(name, (name,)):
+            try:
+                out[name] = metadata.version(dist)
+                break
+            except metadata.PackageNotFoundError:
+                continue
     return out
 
 
