@@ -19,10 +19,12 @@ SPLIT = "all"
 
 @pytest.fixture(scope="module")
 def runs(small_manifest, tmp_path_factory):
-    """passive and random on every object, two episodes per object, same seed; tables on disk."""
+    """wsg50 and random on every object, two episodes per object, same seed; tables on disk.
+    (Two of the cheapest policies to run: the passive pins press until they settle, which took
+    about twice the WSG50's time here, 8.4 s against 4.4 s for the seven objects.)"""
     root = tmp_path_factory.mktemp("compare")
     out = {}
-    for policy in ("passive", "random"):
+    for policy in ("wsg50", "random"):
         table, results = evaluate(small_manifest, SPLIT, get_policy(policy), seed=4, episodes_per_object=2,
                                   log_dir=None, progress=False)
         path = root / f"{policy}.json"
@@ -32,7 +34,7 @@ def runs(small_manifest, tmp_path_factory):
 
 
 def test_episodes_per_object_doubles_the_episodes(runs, small_manifest):
-    _, table, results = runs["passive"]
+    _, table, results = runs["wsg50"]
     ids = sorted(table["per_object"])
     assert ids == sorted(manifest_tags(small_manifest))
     n = 2 * len(ids)
@@ -53,7 +55,7 @@ def test_episodes_per_object_doubles_the_episodes(runs, small_manifest):
 
 
 def test_compare_counts_match_the_episode_lists(runs, small_manifest, tmp_path, capsys):
-    (pa, ta, ra), (pb, tb, rb) = runs["passive"], runs["random"]
+    (pa, ta, ra), (pb, tb, rb) = runs["wsg50"], runs["random"]
     result = compare_tables(pa, pb, manifest_tags(small_manifest))
     ov = result["overall"]
     assert tuple(ov) == BLOCK_KEYS
@@ -84,7 +86,7 @@ def test_compare_counts_match_the_episode_lists(runs, small_manifest, tmp_path, 
     assert "McNemar p" in text and text.splitlines()[3].startswith("all")
     written = orjson.loads(out.read_bytes())
     assert written == orjson.loads(orjson.dumps(result))
-    assert written["a"]["policy"] == "passive" and written["b"]["policy"] == "random"
+    assert written["a"]["policy"] == "wsg50" and written["b"]["policy"] == "random"
     # Swapping A and B swaps wins and losses and negates the difference.
     swapped = compare_tables(pb, pa)
     assert (swapped["overall"]["wins"], swapped["overall"]["losses"]) == (losses, wins)
@@ -93,9 +95,9 @@ def test_compare_counts_match_the_episode_lists(runs, small_manifest, tmp_path, 
 
 
 def test_compare_refuses_other_seeds(runs, small_manifest, tmp_path, capsys):
-    pa = runs["passive"][0]
+    pa = runs["wsg50"][0]
     # Two episodes are enough: under another seed no (object, seed) pair can match.
-    table, _ = evaluate(small_manifest, SPLIT, get_policy("passive"), seed=5, episodes=2,
+    table, _ = evaluate(small_manifest, SPLIT, get_policy("wsg50"), seed=5, episodes=2,
                         log_dir=None, progress=False)
     other = tmp_path / "seed5.json"
     write_table(table, other)
@@ -107,7 +109,7 @@ def test_compare_refuses_other_seeds(runs, small_manifest, tmp_path, capsys):
 
 
 def test_compare_refuses_a_table_without_episodes(runs, tmp_path):
-    pa = runs["passive"][0]
+    pa = runs["wsg50"][0]
     old = orjson.loads(pa.read_bytes())
     del old["episodes"]
     p = tmp_path / "old.json"

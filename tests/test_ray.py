@@ -150,7 +150,9 @@ def test_ray_train_rollout_actors(ray_cluster, tmp_path: Path):
     from curate.rl.train import TrainConfig, Trainer
 
     manifest = primitive_manifest(tmp_path / "objects")
-    cfg = TrainConfig(manifest=str(manifest), out=str(tmp_path / "run"), steps=12, workers=2,
+    # Stage 1 alone: the pre-collection and stage 2 run on the same actor pool, and the local
+    # pool's tests (tests/test_rl.py) take the whole curriculum through it.
+    cfg = TrainConfig(manifest=str(manifest), out=str(tmp_path / "run"), steps=12, workers=2, stage="1",
                       backend="ray", warm_start="none", val_split="", final_eval=False,
                       progress=False, learning_starts=4, utd=1.0, self_buffer=500, pre_buffer=8,
                       log_share=0.0, split="all", checkpoint_s=1e9, tensorboard=False)
