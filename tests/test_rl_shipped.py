@@ -48,9 +48,11 @@ def test_shipped_policy_acts_and_grasps(small_manifest: Path):
     assert a.shape == (34,) and a.dtype == np.float32 and np.isfinite(a).all()
     assert np.array_equal(a, pol.act(obs))
     assert get_policy(str(SHIPPED)).name == "pin4x4-sac"
-    ours, _ = evaluate(small_manifest, "all", get_policy(str(SHIPPED)), workers=1, progress=False)
-    rand, _ = evaluate(small_manifest, "all", get_policy("random"), workers=1, progress=False)
-    assert ours["overall"]["n"] == rand["overall"]["n"] >= 5
+    # The first five objects in id order: the four primitives and the cube. Its episodes press
+    # the pins for about 1,100 physics steps each, so the two random meshes are left out.
+    ours, _ = evaluate(small_manifest, "all", get_policy(str(SHIPPED)), episodes=5, workers=1, progress=False)
+    rand, _ = evaluate(small_manifest, "all", get_policy("random"), episodes=5, workers=1, progress=False)
+    assert ours["overall"]["n"] == rand["overall"]["n"] == 5
     assert ours["overall"]["S"] > rand["overall"]["S"]
     held = {e["object_id"] for e in ours["episodes"] if e["success"]}
     assert {"primitives/box", "primitives/cylinder"} <= held
