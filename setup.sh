@@ -35,7 +35,6 @@ quiet_pip() { "$@" 2> >(grep -v "^WARNING: Location '.*' is ignored" >&2); }
 PY=${PYTHON:-python3}
 LOCK=setup.lock; EXTRAS=""
 ((DEV)) && { LOCK=setup-dev.lock; EXTRAS="[dev,ray]"; }
-PIP=(.venv/bin/python -m pip install -q --no-compile --disable-pip-version-check)
 
 # setup.lock / setup-dev.lock pin every package a fresh resolve of pyproject.toml chose
 # (bash setup.sh --lock writes them). Installing the pins with --no-deps skips pip's resolver,
@@ -61,7 +60,7 @@ install_locked() {
   grep -E '^(setuptools|wheel) @' <<<"$pins" > .venv/lock-build.txt
   { grep -E '^torch @' <<<"$pins"; awk 'NR % 2 == 1' <<<"$small"; } > .venv/lock-a.txt
   { grep -E '^open3d(-cpu)? @' <<<"$pins"; awk 'NR % 2 == 0' <<<"$small"; } > .venv/lock-b.txt
-  quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-build.txt || return 1
+  quiet_pip env -u PYTHONDONTWRITEBYTECODE "${PIP[@]}" --no-deps -r .venv/lock-build.txt || return 1
   # --no-build-isolation: setuptools and wheel (pyproject's build requirements) come from the
   # lock, so the editable install resolves nothing either.
   quiet_pip "${PIP[@]}" --no-deps --no-build-isolation -e . & local e=$!
@@ -107,7 +106,27 @@ PYEOF
   exit 0
 fi
 
-[[ -x .venv/bin/python ]] || "$PY" -m venv .venv
+# A new venv gets pip from this Python's own pip where it can install into another
+# interpreter (`pip --python`, pip 22.3 on), unpacked without compiling: ensurepip, which
+# `python -m venv` runs, byte-compiles all of pip into every new venv, 8 s here before anything
+# else can start, against 3 s this way. The first pip run below writes the bytecode of the
+# part of pip that installs.
+if [[ ! -x .venv/bin/python ]]; then
+  # The wheel ensurepip would install, where this Python's pip takes --python.
+  pip_wheel=$("$PY" - 2> /dev/null <<'PYEOF' || true
+import ensurepip, pathlib, pip
+if tuple(int(x) for x in pip.__version__.split(".")[:2]) >= (22, 3):
+    print(next(pathlib.Path(ensurepip.__file__).parent.glob("_bundled/pip-*.whl"), ""))
+PYEOF
+)
+  if [[ -n "$pip_wheel" ]]; then
+    "$PY" -m venv --without-pip .venv
+    quiet_pip "$PY" -m pip --python .venv/bin/python install -q --no-compile --no-deps --disable-pip-version-check "$pip_wheel"
+  else
+    "$PY" -m venv .venv
+  fi
+fi
+PIP=(.venv/bin/python -m pip install -q --no-compile --disable-pip-version-check)
 # A venv made before the switch to open3d's CPU-only build holds the default wheel, which
 # owns the same files: both go, before anything is installed, and the lock puts the CPU one
 # back (uninstalling one afterwards would delete the other's files).
