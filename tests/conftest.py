@@ -132,19 +132,29 @@ class Killable:
     def __init__(self, start: str, args: list[str], tmp_path: Path):
         self.start, self.args, self.err = start, args, tmp_path / f"stderr-{start}.txt"
         if start == "subprocess":
-            env = {**os.environ, "OMP_NUM_THREADS": "1"}
             with self.err.open("w") as err:
-                self.proc = subprocess.Popen([sys.executable, "-m", "curate.cli", *args], cwd=REPO, env=env,
+                self.proc = subprocess.Popen(self._command(args), cwd=REPO, env=self._env(),
                                              stdout=subprocess.DEVNULL, stderr=err)
         else:
             self.proc = start_cli(args, self.err)
+
+    @staticmethod
+    def _command(args: list[str]) -> list[str]:
+        return [sys.executable, "-m", "curate.cli", *args]
+
+    @staticmethod
+    def _env() -> dict[str, str]:
+        return {**os.environ, "OMP_NUM_THREADS": "1"}
 
     def alive(self) -> bool:
         return (self.proc.poll() if self.start == "subprocess" else self.proc.exitcode) is None
 
     def kill(self) -> None:
         self.proc.kill()
-        self.proc.wait() if self.start == "subprocess" else self.proc.join()
+        if self.start == "subprocess":
+            self.proc.wait()
+        else:
+            self.proc.join()
 
     def failure(self, what: str) -> str:
         return f"{what}: {self.err.read_text()[-2000:]}"
@@ -154,9 +164,8 @@ class Killable:
         this process (``conftest.run_cli``)."""
         args = [*self.args, "--resume"]
         if self.start == "subprocess":
-            env = {**os.environ, "OMP_NUM_THREADS": "1"}
-            return subprocess.run([sys.executable, "-m", "curate.cli", *args], cwd=REPO, env=env,
-                                  capture_output=True, text=True, timeout=600)
+            return subprocess.run(self._command(args), cwd=REPO, env=self._env(), capture_output=True, text=True,
+                                  timeout=600)
         return run_cli(args)
 
 
