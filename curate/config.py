@@ -230,6 +230,9 @@ class SplitConfig:
     """Also build ``unseen:<dataset>`` evaluation sets from objects left out of train/test."""
     holdout_datasets: list[str] = field(default_factory=list)
     """Datasets kept out of train/test entirely; their objects go to ``unseen:<dataset>``."""
+    dataset_tags: bool = False
+    """Tag every object with its source dataset's name (``ycb``, ``kit``, ...), so that
+    ``--split tag:ycb`` selects one dataset and every table can give a row per dataset."""
 
 
 @dataclass

@@ -142,8 +142,42 @@ class RandomPolicy:
         return np.concatenate([pins, [chi1, 0.0]]).astype(np.float32)
 
 
+class RandomThenLift:
+    """Random pins, held, then grasp-then-lift at a set step (``random-gtl:N``).
+
+    At the first step every pin gets a target uniform in [0, travel]; the targets stay the same
+    for N ground steps, then chi1 and chi2 rise together, so the lift runs with the pins held
+    where they pressed. This is the other reading of the paper's random baseline: random pin
+    positions, not random motion (:class:`RandomPolicy` keeps moving the pins in the air and
+    lifts at a random step). ``bench/calibrate.py`` compares the two."""
+
+    gripper = "pin"
+
+    def __init__(self, press_steps: int = 2):
+        if press_steps < 1:
+            raise CurateError(f"random-gtl: press_steps must be at least 1, not {press_steps}")
+        self.press_steps = int(press_steps)
+        self.name = f"random-gtl:{self.press_steps}"
+        self._rng = np.random.default_rng(0)
+        self._pins: np.ndarray | None = None
+        self._step = 0
+
+    def reset(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._pins = None
+        self._step = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self._pins is None:
+            self._pins = self._rng.uniform(0.0, TRAVEL_M, _n_pins(obs))
+        self._step += 1
+        chi = 1.0 if self._step >= self.press_steps else 0.0
+        return np.concatenate([self._pins, [chi, chi]]).astype(np.float32)
+
+
 BASELINES = ("wsg50", "wsg50-f2f", "passive", "random", "passive-1step", "wsg50-1step")
-"""Baseline names. ``passive-fixed:N`` / ``wsg50-fixed:N`` press N ground steps, then lift."""
+"""Baseline names. ``passive-fixed:N`` / ``wsg50-fixed:N`` press N ground steps, then lift;
+``random-gtl:N`` holds random pins N ground steps, then lifts."""
 
 
 def get_baseline(name: str) -> Policy | None:
@@ -160,6 +194,12 @@ def get_baseline(name: str) -> Policy | None:
         return SqueezeThenLift("passive", "pin")
     if name == "random":
         return RandomPolicy()
+    if name.startswith("random-gtl:"):
+        try:
+            k = int(name.split(":", 1)[1])
+        except ValueError:
+            raise CurateError(f"{name!r}: the number of press steps must be an integer") from None
+        return RandomThenLift(k)
     if name in ("passive-1step", "wsg50-1step"):
         return SqueezeThenLift(name, "pin" if name.startswith("passive") else "wsg50", press_steps=1)
     for base in ("passive", "wsg50", "wsg50-f2f"):

@@ -89,3 +89,61 @@ class ScriptedPolicy:
             self._air += 1
             chi2 = 1.0 if self._air >= s.air_steps else 0.0
         return np.concatenate([pins, [chi1, chi2]]).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class PinPattern:
+    """A per-pin grasp: every pin either off (retracted) or sent to its ray distance plus its
+    own press depth, for ``ground_steps`` ground steps, then grasp-then-lift.
+
+    ``press_m`` has one value per pin slot (finger +1 first, row-major from the bottom row, as
+    the observation orders them); a negative value keeps that pin off.
+    """
+
+    name: str
+    press_m: tuple[float, ...]
+    ground_steps: int = 2
+
+
+def random_patterns(n: int, seed: int = 0, n_pins: int = 32, max_off: float = 0.5,
+                    max_press_m: float = 0.035) -> list[PinPattern]:
+    """``n`` seeded random :class:`PinPattern`: pattern j draws an off probability uniform in
+    [0, ``max_off``], then each pin is off with it, else pressed uniform in [0, ``max_press_m``]
+    past its ray distance; 2 or 3 ground steps. Pattern j depends only on (seed, j)."""
+    from curate.seeding import derive_seed
+
+    out = []
+    for j in range(n):
+        rng = np.random.default_rng(derive_seed(seed, "pin-pattern", str(j)))
+        q = rng.uniform(0.0, max_off)
+        off = rng.random(n_pins) < q
+        press = rng.uniform(0.0, max_press_m, n_pins)
+        steps = int(rng.integers(2, 4))
+        out.append(PinPattern(f"random-{seed}-{j:02d}", tuple(np.where(off, -1.0, press).round(5).tolist()), steps))
+    return out
+
+
+class PatternPolicy:
+    """A :class:`PinPattern` as a policy (``name`` is ``pattern:<pattern>``)."""
+
+    gripper = "pin"
+
+    def __init__(self, pattern: PinPattern):
+        self.pattern = pattern
+        self.name = f"pattern:{pattern.name}"
+
+    def reset(self, seed: int | None) -> None:
+        """Deterministic: nothing to seed."""
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        grid = grid_from_observation_size(obs.shape[-1])
+        parts = split_observation(obs, grid)
+        press = np.asarray(self.pattern.press_m, dtype=np.float64)
+        if press.shape != (2 * grid * grid,):
+            raise ValueError(f"{self.name}: {press.size} press values for {2 * grid * grid} pins")
+        reach = parts["pin_extension"] + parts["pin_distance"] + np.maximum(press, 0.0)
+        pins = np.where(press >= 0, np.clip(reach, 0.0, 0.055), 0.0)
+        step = int(np.argmax(parts["step"]))
+        chi = 1.0 if step + 1 >= self.pattern.ground_steps else 0.0
+        return np.concatenate([pins, [chi, chi]]).astype(np.float32)

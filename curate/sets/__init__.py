@@ -226,6 +226,19 @@ def _challenge_sets(units: list[Unit], by_id: dict[str, dict[str, Any]], measure
     return n_candidates, filled
 
 
+def _tag_datasets(units: list[Unit], by_id: dict[str, dict[str, Any]]) -> None:
+    """Give every object its own source dataset's name as a tag (``[split] dataset_tags``).
+
+    A unit's tags become the union of its members' datasets, so a cross-dataset duplicate
+    group stays one stratum in the split; the challenge sets have already been picked, so the
+    new tags cannot move an object into or out of them.
+    """
+    for u in units:
+        for oid in u.members:
+            by_id[oid]["tags"] = sorted(set(by_id[oid]["tags"]) | {_dataset(by_id[oid])})
+        u.tags = tuple(sorted(set(u.tags) | set(u.datasets)))
+
+
 def _split(units: list[Unit], by_id: dict[str, dict[str, Any]], recipe: Recipe,
            warnings: list[str]) -> tuple[dict[str, str | None], int, int]:
     """Each unit's split, written to its members: (rep -> split, train target, test target)."""
@@ -237,11 +250,11 @@ def _split(units: list[Unit], by_id: dict[str, dict[str, Any]], recipe: Recipe,
     pool = []
     for u in units:
         held = [d for d in u.datasets if d in holdout]
-        if u.tags and not sc.challenge_in_train:
+        if (CHAL_H in u.tags or CHAL_T in u.tags) and not sc.challenge_in_train:
             split_of[u.rep] = CHALLENGE_SPLIT
         elif held:
             split_of[u.rep] = f"unseen:{u.dataset if u.dataset in holdout else held[0]}"
-        elif _is_reserve(u, cc) and not u.tags:
+        elif _is_reserve(u, cc) and not (CHAL_H in u.tags or CHAL_T in u.tags):
             split_of[u.rep] = None
         else:
             pool.append(u)
@@ -271,7 +284,7 @@ def _counts(objects: list[dict[str, Any]], n_train: int, n_test: int, warnings: 
                         f"of the {n_train} / {n_test} targeted")
     return {
         "split": dict(sorted(split_counts.items())),
-        "tag": {t: int(tag_counts.get(t, 0)) for t in (CHAL_H, CHAL_T)},
+        "tag": {t: int(tag_counts.get(t, 0)) for t in (CHAL_H, CHAL_T, *sorted(set(tag_counts) - {CHAL_H, CHAL_T}))},
         "split_by_dataset": {s: dict(sorted(c.items())) for s, c in sorted(by_dataset.items())},
     }
 
@@ -301,6 +314,8 @@ def apply_sets(objects: list[dict], rejected: list[dict], recipe: Recipe, manife
     measured = _measure(objects, cc, Path(manifest_dir), warnings)
     units = _units(objects, groups, by_id)
     n_candidates, filled = _challenge_sets(units, by_id, measured, cc, warnings)
+    if recipe.split.dataset_tags:
+        _tag_datasets(units, by_id)
     split_of, n_train, n_test = _split(units, by_id, recipe, warnings)
     counts = _counts(objects, n_train, n_test, warnings)
     unused_reserve = sum(u.size for u in units if _is_reserve(u, cc) and split_of[u.rep] is None)

@@ -47,6 +47,7 @@ EXIT_MARGIN_M = 0.01
 MUJOCO_HZ = 480
 """MuJoCo's physics rate for both grippers (measured, docs/sim2sim.md)."""
 MODES = ("gwl", "gtl", "chi1_0", "chi1_1")
+SUCCESS_RULES = ("lift", "touching")
 FORCE_MODES = ("per_pin", "total")
 OBSERVATIONS = ("state", "student")
 
@@ -83,6 +84,18 @@ class EnvConfig:
     pin_spinning_friction: float = 0.0
     """Spinning (torsional) friction of the pins, fingers and jaws, combined as rolling is
     (0: the paper's bench; Fit2Form's fingers use 1)."""
+    pin_friction_anchor: bool = False
+    """PyBullet's friction anchor on the pins, fingers and jaws (``changeDynamics(...,
+    frictionAnchor=1)``): contact points keep their anchor while they stick instead of
+    drifting. Off on the bench; one of the readings of ``bench/calibrate.py``. PyBullet only."""
+    ground_clearance_m: float = 0.002
+    """Height of the finger area's bottom edge (and of the lowest pin tips' bottoms) above the
+    ground at the start pose (``GripperSpec.ground_clearance_m``)."""
+    success_rule: str = "lift"
+    """How success is judged after the hold. ``"lift"`` (the bench): the object rose at least
+    ``lift_height_m - success_drop_m``, still touches the gripper, and never sank past
+    ``max_penetration_m``. ``"touching"``: Fit2Form's ``check_grasp``, the object still touches
+    the gripper, nothing else (docs/physics.md, "Calibration")."""
     yaw_range_deg: float = 0.0
     """Random object rotation about z at reset, uniform in +-range degrees (rotation sweeps)."""
     lift_height_m: float = 0.30
@@ -180,6 +193,10 @@ class EnvConfig:
             raise CurateError(f"physics_hz {self.resolved_physics_hz()} must be a multiple of control_hz {self.control_hz}")
         if self.observation not in OBSERVATIONS:
             raise CurateError(f"observation must be one of {OBSERVATIONS}, not {self.observation!r}")
+        if self.success_rule not in SUCCESS_RULES:
+            raise CurateError(f"success_rule must be one of {SUCCESS_RULES}, not {self.success_rule!r}")
+        if self.ground_clearance_m < 0:
+            raise CurateError(f"ground_clearance_m must be >= 0, not {self.ground_clearance_m}")
         if self.pin_noise_m < 0:
             raise CurateError(f"pin_noise_m must be >= 0, not {self.pin_noise_m}")
         self.camera_settings().validate()
@@ -213,7 +230,8 @@ class EnvConfig:
         return self.force_n * per_finger if self.force_mode == "per_pin" else self.force_n
 
     def gripper_spec(self) -> GripperSpec:
-        return GripperSpec(kind=self.gripper, grid=self.grid, pin_force_n=self.drive_force())
+        return GripperSpec(kind=self.gripper, grid=self.grid, pin_force_n=self.drive_force(),
+                           ground_clearance_m=self.ground_clearance_m)
 
 
 def observation_size(grid: int = 4, max_steps: int = 11) -> int:
@@ -342,6 +360,7 @@ class PinPressionEnv(gymnasium.Env):
             pin_lateral_friction=cfg.pin_lateral_friction,
             pin_rolling_friction=cfg.pin_rolling_friction,
             pin_spinning_friction=cfg.pin_spinning_friction,
+            pin_friction_anchor=cfg.pin_friction_anchor,
         )
         self._engine: Engine | None = None
         self._loaded = False
@@ -607,6 +626,10 @@ class PinPressionEnv(gymnasium.Env):
         if done < steps_left + hold:
             self._skip(steps_left - min(done, steps_left), hold - max(0, done - steps_left))
             self._success = False
+            self._stage = "done"
+            return
+        if cfg.success_rule == "touching":
+            self._success = self._engine.touching()
             self._stage = "done"
             return
         rose = float(self._engine.object_com()[2]) - self._start_com_z

@@ -45,6 +45,8 @@ class PhysicsConfig:
     pin_spinning_friction: float = 0.0
     """Gripper links' spinning (torsional) friction, combined as rolling friction is. PyBullet
     adds the spinning row only to contacts whose combined rolling friction is positive."""
+    pin_friction_anchor: bool = False
+    """PyBullet's friction anchor on every gripper link (``frictionAnchor=1``)."""
     ground_lateral_friction: float = 1.0
     """Ground plane's lateral friction (plane.urdf's own value)."""
     grasp_xy: tuple[float, float] = (0.0, 0.0)
@@ -213,6 +215,8 @@ def build_scene(
         got = p.getDynamicsInfo(grip, link, physicsClientId=c)[1]
         if abs(got - physics.pin_lateral_friction) > 1e-9:
             raise CurateError(f"PyBullet did not apply pin friction {physics.pin_lateral_friction} (got {got})")
+        if physics.pin_friction_anchor:
+            p.changeDynamics(grip, link, frictionAnchor=1, physicsClientId=c)
     p.setJointMotorControl2(
         grip, lift, p.POSITION_CONTROL, targetPosition=0.0, force=spec.lift_force_n,
         physicsClientId=c,
