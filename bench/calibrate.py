@@ -312,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--md", help="also write the markdown table here")
+    ap.add_argument("--screen", action="store_true",
+                    help="run the sets after 'real' only for the readings that keep passive on it")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -325,9 +327,16 @@ def main(argv: list[str] | None = None) -> int:
     keys: list[str] = []
     t0 = time.perf_counter()
     for group in args.sets:
+        active = readings
+        if args.screen and group != "real" and "real" in args.sets:
+            # Successive halving: a reading that moves passive on the paper's own datasets has
+            # failed already; only the others are worth the paper-scale splits.
+            real = summarise(cells, readings, [k for _, _, k in SETS["real"]])
+            active = [r for r in readings if r.name == "default" or real[r.name].get("passive_kept")]
+            print(f"screened for {group}: {', '.join(r.name for r in active)}", flush=True)
         for manifest, split, key in SETS[group]:
             keys.append(key)
-            for r in readings:
+            for r in active:
                 if r.same_as:
                     if not erp_ignored:
                         print(f"  {r.name}: PyBullet reads these tags here; not modelled, skipped")
@@ -339,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
                     cells[(r.name, key, row)] = run_cell(src, row, manifest, split, args)
     summary = summarise(cells, readings, keys)
     doc = {"settings": {"episodes_per_object": args.episodes_per_object, "yaw_range_deg": args.yaw_range_deg,
-                        "seed": args.seed, "sets": args.sets, "urdf_contact_erp_ignored": erp_ignored},
+                        "seed": args.seed, "sets": args.sets, "screen": args.screen,
+                        "urdf_contact_erp_ignored": erp_ignored},
            "paper": PAPER, "readings": summary, "wall_s": round(time.perf_counter() - t0, 1)}
     (out / "calibrate.json").write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
     md = to_markdown(summary, keys)

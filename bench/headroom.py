@@ -43,7 +43,12 @@ _W: dict[str, Any] = {}
 
 def candidates(n_patterns: int, seed: int) -> dict[str, Any]:
     """Candidate name -> policy, scripted first."""
-    from curate.evaluation.scripted import STRATEGIES, PatternPolicy, ScriptedPolicy, random_patterns
+    from curate.evaluation.scripted import (
+        STRATEGIES,
+        PatternPolicy,
+        ScriptedPolicy,
+        random_patterns,
+    )
 
     out: dict[str, Any] = {f"scripted:{n}": ScriptedPolicy(n) for n in STRATEGIES}
     for pat in random_patterns(n_patterns, seed):
@@ -146,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         r["reading"] = args.reading
         path.write_text(json.dumps(r, indent=1, sort_keys=True) + "\n")
         results[key] = r
-    print(f"| reading | set | rows | episodes | passive S | oracle S | gain | rescued / lost | by scripted |")
+    print("| reading | set | rows | episodes | passive S | oracle S | gain | rescued / lost | by scripted |")
     print("|---|---|---|---|---|---|---|---|---|")
     for key, r in results.items():
         for name, b in [("all", r["all"]), *r["per_dataset"].items()]:
