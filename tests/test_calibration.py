@@ -162,3 +162,22 @@ def test_summary_errors_and_passive_check():
     assert s["default"]["sse_wsg50"] > 0 and "fits_wsg50" in s["default"]
     md = calibrate.to_markdown(s, ["ycb", "kit"])
     assert "**paper**" in md and "| pybullet-mu-0.5 |" in md
+
+
+def test_paper_real_recipe_matches_paper_embedded_and_finds_every_object():
+    """A dry run of manifests/paper_real.toml: normalised as paper_embedded, split 60 / 40 with
+    dataset tags, and every file of ../shared/real read (75 YCB, 123 KIT)."""
+    from curate.build.recipe import collect_records
+    from curate.config import load_recipe
+
+    real = load_recipe(ROOT / "manifests" / "paper_real.toml")
+    emb = load_recipe(ROOT / "manifests" / "paper_embedded.toml")
+    for section in ("normalize", "repair", "decompose", "pointcloud", "verify"):
+        assert getattr(real, section) == getattr(emb, section), section
+    assert real.split.test_fraction == 0.4 and real.split.dataset_tags
+    assert (real.challenge.chal_h, real.challenge.chal_t) == (0, 0)
+    if not (ROOT.parent / "shared" / "real" / "ycb").is_dir():
+        pytest.skip("../shared/real is not on this machine")
+    records, rejected, warnings = collect_records(real)
+    assert not rejected and not warnings
+    assert Counter(r.id.split("/", 1)[0] for r in records) == {"ycb": 75, "kit": 123}
