@@ -40,10 +40,10 @@ def get_policy(name_or_path: str) -> Any:
     if base is not None:
         return base
     if name_or_path.startswith("scripted:"):
-        from curate.evaluation.scripted import STRATEGIES, ScriptedPolicy
+        from curate.evaluation.scripted import LIBRARY, ScriptedPolicy
 
-        if name_or_path[9:] not in STRATEGIES:
-            raise CurateError(f"unknown scripted strategy {name_or_path[9:]!r}; choose from {', '.join(STRATEGIES)}")
+        if name_or_path[9:] not in LIBRARY:
+            raise CurateError(f"unknown scripted strategy {name_or_path[9:]!r}; choose from {', '.join(LIBRARY)}")
         return ScriptedPolicy(name_or_path[9:])
     p = Path(name_or_path)
     if p.is_dir():

@@ -12,6 +12,13 @@ extensions), so it is a :class:`curate.evaluation.baselines.Policy` that any env
 - ``air_steps``: 0 lifts grasp-then-lift (chi1 and chi2 together); n > 0 lifts grasp-while-
   lift and keeps re-aiming the pins at ``press_m`` (or ``air_press_m``) past the surface for n
   air steps before chi2.
+- ``finger_rows``: the rows of each finger when they differ (finger +1's, finger -1's; None
+  for a finger = all its rows); None = both fingers use ``rows``.
+
+:data:`STRATEGIES` holds today's 11 strategies; :data:`LIBRARY` adds the parametrised families
+that the search expert (``curate expert``, docs/expert.md) tries per object: every non-empty
+subset of the 4 rows, press depths, unequal fingers, 1-3 ground steps and grasp-while-lift
+variants. Every name in either runs as ``--policy scripted:NAME``.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ class Strategy:
     ground_steps: int = 1
     air_steps: int = 0
     air_press_m: float = 0.01
+    finger_rows: tuple[tuple[int, ...] | None, tuple[int, ...] | None] | None = None
 
 
 STRATEGIES: dict[str, Strategy] = {s.name: s for s in (
@@ -50,13 +58,61 @@ STRATEGIES: dict[str, Strategy] = {s.name: s for s in (
 )}
 
 
+def _row_name(rows: tuple[int, ...]) -> str:
+    return "".join(str(r) for r in rows)
+
+
+def _library() -> dict[str, Strategy]:
+    """The parametrised families beyond :data:`STRATEGIES` (names are stable: they key the
+    expert's table)."""
+    from itertools import combinations
+
+    out: list[Strategy] = []
+    known = {(s.rows, s.press_m, s.ground_steps, s.air_steps) for s in STRATEGIES.values()}
+    # every non-empty subset of the 4 rows at full travel, 2 ground steps (4 of the 15 are
+    # today's all-2, bottom1-2, bottom2-2 and bottom3-2)
+    for k in (1, 2, 3):
+        for rows in combinations(range(4), k):
+            if (rows, None, 2, 0) not in known:
+                out.append(Strategy(f"rows-{_row_name(rows)}-2", rows=rows, ground_steps=2))
+    # press depths past the ray distance (1 and 2.5 cm are today's press10-2, press25-2)
+    out += [Strategy("press05-2", press_m=0.005, ground_steps=2),
+            Strategy("press40-2", press_m=0.040, ground_steps=2)]
+    # ground steps
+    out += [Strategy("bottom1-1", rows=(0,), ground_steps=1), Strategy("bottom1-3", rows=(0,), ground_steps=3),
+            Strategy("bottom2-3", rows=(0, 1), ground_steps=3), Strategy("press10-3", press_m=0.010, ground_steps=3),
+            Strategy("press25-3", press_m=0.025, ground_steps=3)]
+    # unequal fingers: a = finger +1, b = finger -1
+    for a, b in (((0,), None), (None, (0,)), ((0, 1), None), (None, (0, 1)), ((0,), (0, 1)), ((0, 1), (0,))):
+        name = f"a{_row_name(a) if a else 'full'}-b{_row_name(b) if b else 'full'}-2"
+        out.append(Strategy(name, finger_rows=(a, b), ground_steps=2))
+    # grasp-while-lift: chi1 fires during the press (after ground step 1 or 2) and the pins
+    # re-aim past the surface for 1-4 air steps
+    for base, kw in (("all", {}), ("bottom1", {"rows": (0,)}), ("bottom2", {"rows": (0, 1)}),
+                     ("press10", {"press_m": 0.010}), ("press05", {"press_m": 0.005}),
+                     ("bottom3", {"rows": (0, 1, 2)}), ("press25", {"press_m": 0.025})):
+        for g, air in ((1, 1), (1, 2), (1, 4), (2, 1), (2, 3)):
+            name = f"{base}-{g}-air{air}"
+            if base in ("bottom3", "press25", "press05") and (g, air) != (2, 1):
+                continue
+            out.append(Strategy(name, ground_steps=g, air_steps=air, air_press_m=0.01, **kw))
+    lib = {s.name: s for s in out}
+    clash = set(lib) & set(STRATEGIES)
+    assert not clash, clash
+    return lib
+
+
+LIBRARY: dict[str, Strategy] = {**STRATEGIES, **_library()}
+"""Today's strategies and the parametrised families: every ``scripted:NAME``."""
+
+
 class ScriptedPolicy:
     """A :class:`Strategy` as a policy (``name`` is ``scripted:<strategy>``)."""
 
     gripper = "pin"
 
     def __init__(self, strategy: Strategy | str):
-        self.strategy = STRATEGIES[strategy] if isinstance(strategy, str) else strategy
+        self.strategy = LIBRARY[strategy] if isinstance(strategy, str) else strategy
         self.name = f"scripted:{self.strategy.name}"
         self._air = 0
 
@@ -74,7 +130,14 @@ class ScriptedPolicy:
         step = int(np.argmax(parts["step"]))
         slot = np.arange(n) % (grid * grid)
         row = slot // grid
-        active = np.ones(n, bool) if s.rows is None else np.isin(row, s.rows)
+        if s.finger_rows is None:
+            active = np.ones(n, bool) if s.rows is None else np.isin(row, s.rows)
+        else:
+            # slots of finger +1 come first (curate.sim.gripper.pin_layout)
+            first = np.arange(n) < grid * grid
+            ra, rb = s.finger_rows
+            active = np.where(first, np.ones(n, bool) if ra is None else np.isin(row, ra),
+                              np.ones(n, bool) if rb is None else np.isin(row, rb))
         press = s.press_m if stage == "ground" else (s.press_m if s.press_m is not None else s.air_press_m)
         if press is None:
             pins = np.where(active, travel, 0.0)

@@ -1,0 +1,120 @@
+"""``curate expert`` (issue #29): the candidate library, the table, resuming, the summary."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import simkit
+
+from curate.cli import main
+from curate.errors import CurateError
+from curate.evaluation.scripted import LIBRARY, STRATEGIES, ScriptedPolicy
+from curate.policies import get_policy
+from curate.rl.expert.candidates import SearchSpec, expand, family, search_patterns
+from curate.rl.expert.table import Table, unit_seed, unit_yaw
+from curate.sim.env import observation_size
+
+
+@pytest.fixture(scope="module")
+def manifest(tmp_path_factory):
+    root = tmp_path_factory.mktemp("expert")
+    mp = simkit.cache_env(root / "cache")
+    yield simkit.primitive_manifest(root / "objects")
+    mp.__exit__(None, None, None)
+
+
+def test_library_families_and_names():
+    assert len(LIBRARY) + 1 >= 48  # with passive
+    assert all(LIBRARY[n] == s for n, s in STRATEGIES.items())
+    subsets = {s.rows for s in LIBRARY.values() if s.press_m is None and s.ground_steps == 2
+               and s.air_steps == 0 and s.finger_rows is None}
+    assert len(subsets) == 15  # every non-empty subset of the 4 rows (None = all four)
+    assert {s.press_m for s in LIBRARY.values()} >= {None, 0.005, 0.01, 0.025, 0.04}
+    assert {s.ground_steps for s in LIBRARY.values()} == {1, 2, 3}
+    assert {s.air_steps for s in LIBRARY.values()} >= {0, 1, 2, 3, 4}
+    for name in ("a0-bfull-2", "all-1-air2", "rows-13-2"):
+        assert get_policy(f"scripted:{name}").name == f"scripted:{name}"
+
+
+def test_unequal_fingers_extend_only_their_rows():
+    pol = ScriptedPolicy("a0-bfull-2")
+    act = pol.act(np.zeros(observation_size(4), np.float32))
+    a, b = act[:16], act[16:32]
+    assert np.all(a[:4] == 0.055) and np.all(a[4:] == 0.0)  # finger +1: bottom row only
+    assert np.all(b == 0.055)  # finger -1: its whole face
+
+
+def test_candidate_specs():
+    names, search = expand(["library", "search:16"])
+    assert names[0] == "passive" and len(names) == len(LIBRARY) + 1 and search == SearchSpec(16)
+    assert expand(["passive", "scripted", "passive"])[0][:2] == ["passive", "scripted:all-1"]
+    assert family("scripted:bottom1-1-air2") == "grasp-while-lift" and family("pattern:search-001") == "search"
+    for bad, match in (("search:x", "integer"), ("scripted:nope", "unknown scripted"), ("wsg50", "pin grasps"),
+                       ("nothing", "unknown candidate")):
+        with pytest.raises(CurateError, match=match):
+            expand([bad])
+
+
+def test_search_stops_at_the_first_success_and_is_seeded():
+    calls = []
+
+    def evaluate(press, steps):
+        calls.append(press.copy())
+        ok = len(calls) == 7
+        return ok, float(ok) * 10 + float((press >= 0).mean())
+
+    runs = list(search_patterns(np.random.default_rng(3), SearchSpec(16), evaluate))
+    assert len(runs) == 7 and runs[-1][2] and all(len(p) == 32 for p, *_ in runs)
+    again = []
+    list(search_patterns(np.random.default_rng(3), SearchSpec(16), lambda p, s: (again.append(p) or False, 0.0)))
+    assert len(again) == 16 and all(np.array_equal(x, y) for x, y in zip(calls[:6], again[:6]))
+
+
+def test_units_are_seeded():
+    assert unit_yaw(0, "a/b", 0, 45) == 0.0
+    y = unit_yaw(0, "a/b", 1, 45)
+    assert -45 <= y <= 45 and y == unit_yaw(0, "a/b", 1, 45) != unit_yaw(1, "a/b", 1, 45)
+    assert unit_seed(0, "a/b", 1) != unit_seed(0, "a/b", 2)
+
+
+def test_table_survives_a_cut_journal(tmp_path):
+    t = Table(tmp_path, shard_rows=2)
+    row = {"object": "o", "yaw_index": 0, "candidate": "passive", "success": True}
+    t.add([dict(row)])
+    with open(t.journal, "a") as fh:
+        fh.write('{"object": "o", "yaw_ind')  # a kill in the middle of a line
+    assert [r["candidate"] for r in Table(tmp_path, 2).load()] == ["passive"]
+
+
+def test_expert_table_resume_and_summary(manifest, tmp_path, capsys):
+    out = tmp_path / "table"
+    args = ["expert", "--manifest", str(manifest), "--split", "all", "--yaws", "2", "--keep", "1",
+            "--out", str(out), "--candidates", "passive", "scripted:all-2", "scripted:bottom1-1-air2",
+            "search:2", "--workers", "1", "--shard-rows", "4", "--no-progress"]
+    assert main(args) == 0
+    import pyarrow.parquet as pq
+
+    rows = [r for p in sorted((out / "shards").glob("*.parquet")) for r in pq.read_table(p).to_pylist()]
+    # unit 0: all three candidates on both objects; unit 1: each object's best one
+    assert len([r for r in rows if r["yaw_index"] == 0 and not r["candidate"].startswith("pattern:")]) == 6
+    assert len([r for r in rows if r["yaw_index"] == 1 and not r["candidate"].startswith("pattern:")]) == 2
+    assert {"object", "yaw_deg", "seed", "candidate", "success", "Q1", "T", "steps", "mode",
+            "early_exit", "press"} <= set(rows[0])
+    assert all(r["yaw_deg"] == 0.0 for r in rows if r["yaw_index"] == 0)
+    for r in rows:
+        if r["candidate"].startswith("pattern:"):
+            assert len(r["press"]) == 32 and r["ground_steps"] in (2, 3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == len(rows) and summary["coverage"]["objects"] == 2
+    assert summary["all"]["oracle_S"] >= summary["all"]["passive_S"]
+    assert (out / "summary.png").is_file() and "oracle S" in (out / "summary.md").read_text()
+    # A second run without --resume refuses; with it, nothing is left to do.
+    with pytest.raises(CurateError, match="--resume"):
+        from curate.rl.expert.table import ExpertConfig, run_expert
+
+        run_expert(ExpertConfig(manifest=str(manifest), split="all", out=str(out)), progress=False)
+    assert main(args + ["--resume"]) == 0
+    meta = json.loads((out / "expert.json").read_text())
+    assert len(meta["stretches"]) == 2 and meta["stretches"][1]["episodes"] == 0
