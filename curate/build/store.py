@@ -19,13 +19,12 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Iterator
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from curate.fileio import atomic_write_bytes, sha256_file  # noqa: F401 - re-exported
+from curate.fileio import atomic_write_bytes, make_temp_dir, sha256_file  # noqa: F401 - re-exported
 
 RESULT_FILE = "result.json"
 
@@ -165,7 +164,8 @@ class Store:
         """A fresh temporary folder to build ``key`` in; removed unless committed."""
         tmp_root = self.root / "tmp"
         tmp_root.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f"{key[:12]}.", dir=tmp_root))
+        # Renamed into place on commit, so it must carry the umask's folder mode already.
+        tmp = make_temp_dir(tmp_root, prefix=f"{key[:12]}.")
         try:
             yield tmp
         finally:

@@ -303,7 +303,8 @@ def _prepare(archive: Path, root: Path, name: str) -> Path:
 
 
 def _copy(archive: Path, src: BinaryIO, out: Path, sink: _Sink) -> None:
-    fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    # 0o666, as open() asks for: the user's umask decides the mode, not the archive.
+    fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o666)
     with os.fdopen(fd, "wb") as dst:
         while True:
             block = src.read(_CHUNK)
@@ -391,7 +392,7 @@ def _extract_7z(archive: Path, members: list[Member], root: Path, budget: list[i
             self.fh = None
             if m.kind == "file":
                 out = _prepare(archive, root, m.name)
-                fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+                fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o666)
                 self.fh = os.fdopen(fd, "wb")
 
         def write(self, s: bytes | bytearray) -> int:
