@@ -14,6 +14,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from curate.bullet import import_pybullet
 from curate.errors import ManifestError
 
 SCHEMA_VERSION = 1
@@ -144,10 +145,9 @@ def verify_manifest(path: Path | str, load_urdfs: bool = True) -> list[str]:
 
 
 def _check_urdfs(mpath: Path, objects: list[dict[str, Any]]) -> list[str]:
-    import pybullet as pb
-
     from curate.mesh.verify import body_extents
 
+    pb = import_pybullet()
     problems = []
     cid = pb.connect(pb.DIRECT)
     try:

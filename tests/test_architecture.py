@@ -15,7 +15,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent / "curate"
 
 LAYERS: list[tuple[str, ...]] = [
-    ("curate", "curate.errors", "curate.seeding", "curate.config", "curate.fileio", "curate.cliutil"),
+    ("curate", "curate.errors", "curate.seeding", "curate.config", "curate.fileio", "curate.bullet",
+     "curate.cliutil"),
     ("curate.sources", "curate.mesh"),
     ("curate.manifest",),
     ("curate.sets",),

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from curate.bullet import import_pybullet
 from curate.episodes.reader import LogError, expand_logs, read_episode
 
 LAYOUTS = ("sequence", "tiles")
@@ -249,10 +250,9 @@ class SceneRenderer:
     """One DIRECT PyBullet client that poses logged episodes and draws them with TinyRenderer."""
 
     def __init__(self, width: int, height: int, camera: str = "follow", shadows: bool = False):
-        import pybullet as p
-
         from curate.errors import CurateError
 
+        p = import_pybullet()
         if camera not in CAMERAS:
             raise CurateError(f"camera must be one of {', '.join(CAMERAS)}, not {camera!r}")
         self.p = p

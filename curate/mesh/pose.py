@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from curate.bullet import import_pybullet
 from curate.errors import StageError
 
 # Hulls above this many faces are coarsened for the stable-pose search only.
@@ -234,8 +235,7 @@ def _settle(
         (rotation (3, 3) from the current frame to the settled one, xy drift of the COM in
         metres, simulation steps taken, whether it came to rest).
     """
-    import pybullet as p
-
+    p = import_pybullet()
     scale = box_size_m / float(np.ptp(hull_points, axis=0).max())
     mass = 0.05
     moments, axes = np.linalg.eigh(inertia_per_kg * scale * scale * mass)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from curate.bullet import import_pybullet
 from curate.config import VerifyConfig
 from curate.errors import StageError
 
@@ -59,8 +60,7 @@ def verify_object(
         StageError: ``("verify", reason)`` when the URDF does not load or any check fails;
             the reason lists every failed check with its measured value and limit.
     """
-    import pybullet as p
-
+    p = import_pybullet()
     path = Path(urdf_path)
     if not path.is_file():
         raise StageError("verify", f"{path}: URDF not found")

@@ -16,6 +16,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from curate.bullet import import_pybullet
+
 log = logging.getLogger(__name__)
 
 THUMB_PX = 160
@@ -38,8 +40,7 @@ class Renderer:
     """One DIRECT-mode PyBullet client that renders meshes to PNG thumbnails."""
 
     def __init__(self, size: int = THUMB_PX):
-        import pybullet as p
-
+        p = import_pybullet()
         self.p = p
         self.size = size
         self.cid = p.connect(p.DIRECT)

@@ -31,6 +31,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from curate.bullet import import_pybullet
 from curate.errors import CurateError
 from curate.sim import scene as sc
 from curate.sim.camera import CameraSettings, InHandCamera, noise_seed
@@ -300,8 +301,7 @@ def select_objects(manifest: dict[str, Any], split: str, where: str) -> list[dic
 
 
 def _quat_in_frame(q: np.ndarray, frame_q: np.ndarray) -> np.ndarray:
-    import pybullet as p
-
+    p = import_pybullet()
     inv = p.invertTransform((0, 0, 0), frame_q.tolist())[1]
     return np.asarray(p.multiplyTransforms((0, 0, 0), inv, (0, 0, 0), q.tolist())[1])
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from curate.bullet import import_pybullet
 from curate.errors import CurateError
 from curate.sim.gripper import GripperSpec, pin_layout, write_gripper_urdf
 
@@ -85,14 +86,12 @@ class Scene:
 
 def connect() -> int:
     """A new headless PyBullet client."""
-    import pybullet as p
-
+    p = import_pybullet()
     return p.connect(p.DIRECT)
 
 
 def disconnect(client: int) -> None:
-    import pybullet as p
-
+    p = import_pybullet()
     try:
         p.disconnect(physicsClientId=client)
     except p.error:
@@ -116,8 +115,7 @@ def object_start_pose(
 
     Returns: position (3,) and quaternion (4,) xyzw, float64.
     """
-    import pybullet as p
-
+    p = import_pybullet()
     rp = entry.get("resting_pose") or {}
     pos = np.asarray(rp.get("position", [0.0, 0.0, 0.0]), dtype=np.float64)
     quat = rp.get("quaternion", [0.0, 0.0, 0.0, 1.0])
@@ -150,9 +148,9 @@ def build_scene(
         urdf: the object's URDF (inertia taken from the file, not recomputed by PyBullet).
         drive_force_n: force of each pin drive (pin gripper) or each jaw (wsg50).
     """
-    import pybullet as p
     import pybullet_data
 
+    p = import_pybullet()
     c = client
     p.resetSimulation(physicsClientId=c)
     p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -236,8 +234,7 @@ def build_scene(
 
 def object_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """The object's URDF link frame in the world: position (3,), quaternion (4,) xyzw."""
-    import pybullet as p
-
+    p = import_pybullet()
     c = scene.client
     com_pos, com_orn = p.getBasePositionAndOrientation(scene.obj, physicsClientId=c)
     ipos, iorn = p.invertTransform(*scene.object_inertial)
@@ -247,15 +244,13 @@ def object_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 def object_com(scene: Scene) -> np.ndarray:
     """The object's centre of mass in the world, (3,) float64."""
-    import pybullet as p
-
+    p = import_pybullet()
     return np.asarray(p.getBasePositionAndOrientation(scene.obj, physicsClientId=scene.client)[0])
 
 
 def palm_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """The palm frame (centre of the finger area) in the world: position (3,), quaternion (4,)."""
-    import pybullet as p
-
+    p = import_pybullet()
     st = p.getLinkState(scene.gripper, scene.lift_joint, computeForwardKinematics=1,
                         physicsClientId=scene.client)
     return np.asarray(st[4], dtype=np.float64), np.asarray(st[5], dtype=np.float64)
@@ -263,8 +258,7 @@ def palm_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 def drive_positions(scene: Scene) -> np.ndarray:
     """(len(drive_joints),) float64: current positions of the pin or jaw joints, metres."""
-    import pybullet as p
-
+    p = import_pybullet()
     st = p.getJointStates(scene.gripper, scene.drive_joints, physicsClientId=scene.client)
     return np.asarray([s[0] for s in st], dtype=np.float64)
 
@@ -275,15 +269,13 @@ def slot_extensions(scene: Scene) -> np.ndarray:
 
 
 def lift_position(scene: Scene) -> float:
-    import pybullet as p
-
+    p = import_pybullet()
     return float(p.getJointState(scene.gripper, scene.lift_joint, physicsClientId=scene.client)[0])
 
 
 def set_drive_targets(scene: Scene, targets: np.ndarray) -> None:
     """Command the pin (or jaw) drives to ``targets`` (len(drive_joints),) metres."""
-    import pybullet as p
-
+    p = import_pybullet()
     # Per-joint calls: setJointMotorControlArray cannot set the speed cap (maxVelocity).
     for j, t in zip(scene.drive_joints, targets):
         p.setJointMotorControl2(
@@ -294,8 +286,7 @@ def set_drive_targets(scene: Scene, targets: np.ndarray) -> None:
 
 
 def set_lift_target(scene: Scene, z: float) -> None:
-    import pybullet as p
-
+    p = import_pybullet()
     p.setJointMotorControl2(
         scene.gripper, scene.lift_joint, p.POSITION_CONTROL, targetPosition=float(z),
         force=scene.spec.lift_force_n, physicsClientId=scene.client,
@@ -309,8 +300,7 @@ def contacts(scene: Scene) -> list[dict[str, Any]]:
     ``normal`` (3,) unit, from the gripper INTO the object, ``force`` (N, normal force),
     ``distance`` (m, negative = penetration).
     """
-    import pybullet as p
-
+    p = import_pybullet()
     out = []
     for cp in p.getContactPoints(bodyA=scene.obj, bodyB=scene.gripper, physicsClientId=scene.client):
         out.append({
@@ -326,8 +316,7 @@ def contacts(scene: Scene) -> list[dict[str, Any]]:
 
 def deepest_penetration(scene: Scene) -> float:
     """Deepest object-gripper penetration now, metres (0 when none)."""
-    import pybullet as p
-
+    p = import_pybullet()
     deepest = 0.0
     for cp in p.getContactPoints(bodyA=scene.obj, bodyB=scene.gripper, physicsClientId=scene.client):
         if -cp[8] > deepest:
@@ -336,8 +325,7 @@ def deepest_penetration(scene: Scene) -> float:
 
 
 def object_gripper_touching(scene: Scene) -> bool:
-    import pybullet as p
-
+    p = import_pybullet()
     return bool(p.getContactPoints(bodyA=scene.obj, bodyB=scene.gripper, physicsClientId=scene.client))
 
 
@@ -354,8 +342,7 @@ def reach_gap(scene: Scene) -> float:
     gripper's lower than the true geometry, both on the safe side. An articulated object
     (links) gets -inf: the bound does not hold for it.
     """
-    import pybullet as p
-
+    p = import_pybullet()
     c = scene.client
     if p.getNumJoints(scene.obj, physicsClientId=c) > 0:
         return -math.inf

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from curate.bullet import import_pybullet
 from curate.sim import scene as sc
 
 
@@ -33,8 +34,7 @@ class PyBulletEngine:
         self.travel_m = spec.travel_m
 
     def step(self) -> None:
-        import pybullet as p
-
+        p = import_pybullet()
         p.stepSimulation(physicsClientId=self.scene.client)
 
     def set_drive_targets(self, targets: np.ndarray) -> None:
@@ -56,8 +56,7 @@ class PyBulletEngine:
         return sc.slot_extensions(self.scene)
 
     def cast_rays(self, starts: np.ndarray, dirs: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
-        import pybullet as p
-
+        p = import_pybullet()
         ends = starts + dirs * length
         res = p.rayTestBatch(starts.tolist(), ends.tolist(), collisionFilterMask=sc.OBJECT_GROUP,
                              physicsClientId=self.scene.client)
@@ -82,10 +81,9 @@ class PyBulletEngine:
                       near: float, far: float) -> tuple[np.ndarray, np.ndarray]:
         """TinyRenderer on the CPU (no GPU or display): rgb (H, W, 3) uint8 and z-depth
         (H, W) float32 metres from the z-buffer (curate.sim.camera.zbuffer_to_depth)."""
-        import pybullet as p
-
         from curate.sim.camera import gl_list, zbuffer_to_depth
 
+        p = import_pybullet()
         _, _, rgba, zbuf, _ = p.getCameraImage(
             width, height, gl_list(view), gl_list(proj), renderer=p.ER_TINY_RENDERER, shadow=0,
             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.scene.client)
