@@ -286,6 +286,43 @@ def test_logs_cli_info_analyze(tmp_path, real_logs, capsys):
     assert len(list(plots.glob("*.png"))) == 2
 
 
+def test_logs_info_prints_each_result(tmp_path, real_logs, box_obj, synthetic_log, capsys):
+    from curate.episodes.cli import format_result
+
+    _, _, results, logs = real_logs
+    assert run_logs(_ns(logs_command="info", logs=[str(logs)])) == 0
+    out = capsys.readouterr().out
+    # The /episode/result record of each log, in the order of the logs (the episodes' order).
+    lines = [ln.strip() for ln in out.splitlines() if ln.strip().startswith("result:")]
+    assert lines == [f"result: {format_result(r)}" for r in results]
+    assert format_result({"success": True, "mode": "GwL", "Q1": 0.25, "T_grasp": 1.5, "T_lift": 2.0,
+                          "steps": 60, "return": -600.0}) == (
+        "success (GwL), Q1 0.250, T 3.50 s (grasp 1.50 + lift 2.00), 60 steps, return -600.0")
+    # A log without the record: recomputed from its last step, and said so; cut off: none.
+    open_log = write_synthetic(tmp_path / "open.mcap", box_obj, steps=3, terminal=False)
+    assert run_logs(_ns(logs_command="info", logs=[str(synthetic_log), str(open_log)])) == 0
+    out = capsys.readouterr().out
+    assert "result: success (GwL), Q1 0.250, T 3.50 s (grasp 1.50 + lift 2.00), 60 steps, return -600.0 " \
+           "(from the last step)" in out
+    assert "result: none (the episode has no terminal step: cut off?)" in out
+
+
+def test_logs_info_on_a_cut_log_gives_the_fix_not_the_reader_error(tmp_path, synthetic_log, caplog):
+    import logging
+
+    data = synthetic_log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with caplog.at_level(logging.DEBUG, logger="curate.episodes"), \
+            pytest.raises(LogError) as e:
+        run_logs(_ns(logs_command="info", logs=[str(cut)]))
+    msg = str(e.value)
+    assert msg == (f"{cut}: not a complete MCAP (cut off, as by a crash); "
+                   f"run `curate logs recover {cut} --out FIXED.mcap`")
+    # The reader's own error is in the debug log, for `curate -v`.
+    assert any("mcap reader" in r.getMessage() for r in caplog.records)
+
+
 def _ns(**kw):
     import argparse
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import orjson
 import pytest
+from conftest import run_cli
 from simkit import primitive_manifest
 
 from curate.cli import main
 from curate.errors import CurateError
 from curate.evaluation.eval import evaluate, run_name
-from curate.policies import get_policy
+from curate.policies import REPO_POLICIES, get_policy
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +124,27 @@ def test_bad_inputs(manifest, tmp_path):
         evaluate(manifest, "all", get_policy("wsg50"), config=EnvConfig(gripper="pin"), progress=False)
     assert run_name("passive", "tag:chal-h", 3) == "passive-tag-chal-h-s3"
     assert run_name("passive", "test", 0, manifest="default") == "default-passive-test-s0"
+
+
+def test_policy_paths_and_bare_folder_names(manifest, tmp_path, monkeypatch):
+    shipped = REPO_POLICIES / "pin4x4-sac"
+    monkeypatch.chdir(tmp_path)
+    # A path with a "/" that leads nowhere says so, naming the path, not "unknown policy".
+    r = run_cli(["eval", "--manifest", str(manifest), "--policy", "policies/nosuch", "--no-progress"])
+    assert r.returncode != 0
+    assert "policies/nosuch: no such policy folder" in r.stderr and "unknown policy" not in r.stderr
+    # From another folder, the repository's folder of that path is offered.
+    with pytest.raises(CurateError, match=f"did you mean {shipped}\\?"):
+        get_policy("policies/pin4x4-sac")
+    # A bare name finds the one folder it can mean, and loads it as that path.
+    pol = get_policy("pin4x4-sac")
+    assert pol.name == "pin4x4-sac" and pol.source == str(shipped) and pol.label == str(shipped)
+    # Two different folders of that name: refused, both named.
+    (tmp_path / "policies" / "pin4x4-sac").mkdir(parents=True)
+    with pytest.raises(CurateError, match="ambiguous: did you mean policies/pin4x4-sac or "):
+        get_policy("pin4x4-sac")
+    # From the repository's root both paths are the same folder: it resolves, as typed there.
+    monkeypatch.chdir(REPO_POLICIES.parent)
+    assert get_policy("pin4x4-sac").label == "policies/pin4x4-sac"
+    with pytest.raises(CurateError, match="unknown policy 'no-such-policy'"):
+        get_policy("no-such-policy")

@@ -68,3 +68,11 @@ def test_a_file_is_not_a_policy(tmp_path: Path):
         get_policy(str(f))
     with pytest.raises(CurateError, match="not a policy folder"):
         get_policy(str(tmp_path))
+
+
+def test_policies_readme_lists_every_folder():
+    # The table in policies/README.md is how a newcomer finds the shipped folders.
+    text = (REPO / "policies" / "README.md").read_text()
+    folders = sorted(p.name for p in (REPO / "policies").iterdir() if p.is_dir())
+    assert "pin4x4-sac-student" in folders and "pin4x4-embedded-demos-student" in folders
+    assert [f for f in folders if f"| `{f}/" not in text] == []

@@ -6,12 +6,14 @@ LOG arguments are MCAP files or folders (searched recursively for ``*.mcap``).
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 from typing import Any
 
 from curate.errors import CurateError
 
+log = logging.getLogger(__name__)
 
 def configure_logs(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="logs_command", metavar="ACTION", required=True)
@@ -78,7 +80,10 @@ def _info(path: Path) -> str:
         try:
             summary = make_reader(fh).get_summary()
         except Exception as e:  # the mcap reader raises several types for a cut-off file
-            raise LogError(f"{path}: not a complete MCAP ({type(e).__name__}: {e}); "
+            # Its message (a record "length" read from the middle of a chunk) means nothing to
+            # a user; the fix does. It stays in the debug log.
+            log.debug("%s: mcap reader: %s: %s", path, type(e).__name__, e)
+            raise LogError(f"{path}: not a complete MCAP (cut off, as by a crash); "
                            f"run `curate logs recover {path} --out FIXED.mcap`") from None
     if summary is None or summary.statistics is None:
         raise LogError(f"{path}: MCAP has no summary section")
@@ -91,7 +96,35 @@ def _info(path: Path) -> str:
         schema = summary.schemas.get(ch.schema_id)
         lines.append(f"  {ch.topic:<34}{st.channel_message_counts.get(cid, 0):>6}  {schema.name if schema else '-'}")
     lines.append(f"  attachments: {', '.join(a.name for a in summary.attachment_indexes) or 'none'}")
+    lines.append(f"  result: {_result(path)}")
     return "\n".join(lines)
+
+
+def _result(path: Path) -> str:
+    """The episode's result as ``logs info`` prints it: the log's ``/episode/result`` record;
+    for a log without one (written before it existed, or by hand), the result recomputed from
+    its last step; else why there is none."""
+    from curate.episodes.reader import LogError, iter_messages, read_episode
+
+    recorded = [msg for *_, msg in iter_messages(path, ["/episode/result"])]
+    if recorded:
+        return format_result(recorded[-1])
+    try:
+        return format_result(read_episode(path, ["/info", "/reward"]).result()) + " (from the last step)"
+    except LogError:
+        return "none (the episode has no terminal step: cut off?)"
+
+
+def format_result(r: dict[str, Any]) -> str:
+    """One line for an episode result record (``curate.episodes.results.episode_result``):
+    success or failure and its mode, Q1, T = T_grasp + T_lift (the table's T), steps, return."""
+    outcome = "success" if r.get("success") else "failure"
+    if r.get("mode"):
+        outcome += f" ({r['mode']})"
+    tg, tl = float(r.get("T_grasp", 0.0)), float(r.get("T_lift", 0.0))
+    return (f"{outcome}, Q1 {float(r.get('Q1', 0.0)):.3f}, T {tg + tl:.2f} s "
+            f"(grasp {tg:.2f} + lift {tl:.2f}), {r.get('steps', '?')} steps, "
+            f"return {float(r.get('return', 0.0)):.1f}")
 
 
 def run_logs(args: argparse.Namespace) -> int:

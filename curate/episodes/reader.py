@@ -42,7 +42,9 @@ def _open_reader(path: Path, fh: Any) -> Any:
         reader = make_reader(fh)
         reader.get_summary()  # a file cut off by a crash has no footer and fails here
     except (McapError, EOFError, ValueError, OSError) as e:
-        raise LogError(f"{path}: cannot read as an indexed MCAP ({e}); if the run crashed, "
+        # The reader's own words (a bogus record length, a missing footer) stay in the debug log.
+        log.debug("%s: mcap reader: %s: %s", path, type(e).__name__, e)
+        raise LogError(f"{path}: cannot read as an indexed MCAP (cut off or damaged); if the run crashed, "
                        f"try `curate logs recover {path} --out FIXED.mcap`") from None
     return reader
 

@@ -120,7 +120,7 @@ class EpisodeWriter:
             w.record(0, t, obs_parts, info, snapshot)  # after reset
             for each step k:
                 w.record(k, t, obs_parts, info, snapshot, action=a, reward=r, ...)
-            w.result(result_dict)
+            w.result(result_dict, t)
 
     ``step_ends`` lists (step, file offset) after each control step's chunk was flushed: a file
     cut at or after that offset still holds the whole step.

@@ -19,7 +19,7 @@ from curate.evaluation.eval import (
     sweep,
     sweep_policies,
 )
-from curate.policies import get_policy
+from curate.policies import POLICY_HELP, get_policy
 
 
 def _env_config_cls() -> type:
@@ -34,8 +34,7 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--manifest", required=True, help="manifest JSON built by `curate build`")
     p.add_argument("--split", default="test", help=f"{SPLIT_HELP} (default: test)")
     p.add_argument("--policy", required=True, action="append",
-                   help="a baseline (wsg50, wsg50-f2f, passive, random, passive-1step, ...), "
-                   "scripted:<strategy>, or a policy folder; with --sweep it may be given more than "
+                   help=f"{POLICY_HELP}; with --sweep it may be given more than "
                    "once to draw several policies in one plot")
     p.add_argument("--episodes", type=int, default=None, help="episodes to run (default: one per object)")
     p.add_argument("--episodes-per-object", type=int, default=None, metavar="K",
