@@ -10,6 +10,7 @@ from simkit import primitive_manifest
 from curate.cli import main
 from curate.errors import CurateError
 from curate.evaluation.eval import evaluate, run_name
+from curate.evaluation.metrics import small_table_warning, to_text
 from curate.policies import REPO_POLICIES, get_policy
 
 
@@ -23,14 +24,14 @@ def cli_run(tmp_path_factory, manifest):
     """`curate eval` with the passive baseline over both objects, logged."""
     root = tmp_path_factory.mktemp("eval_run")
     out = root / "table.json"
-    rc = main(["eval", "--manifest", str(manifest), "--split", "all", "--policy", "passive",
-               "--seed", "2", "--log-dir", str(root / "logs"), "--out", str(out), "--no-progress"])
-    assert rc == 0
-    return root, out
+    run = run_cli(["eval", "--manifest", str(manifest), "--split", "all", "--policy", "passive",
+                   "--seed", "2", "--log-dir", str(root / "logs"), "--out", str(out), "--no-progress"])
+    assert run.returncode == 0, run.stderr
+    return root, out, run
 
 
-def test_eval_table_file_shape(cli_run, capsys):
-    root, out = cli_run
+def test_eval_table_file_shape(cli_run):
+    root, out, _ = cli_run
     table = orjson.loads(out.read_bytes())
     assert set(table) == {"overall", "per_dataset", "per_object", "episodes", "policy", "manifest",
                           "split", "seed"}
@@ -53,8 +54,22 @@ def test_eval_table_file_shape(cli_run, capsys):
     assert len(list((root / "logs").glob("*.mcap"))) == 2
 
 
+def test_small_table_warns_and_every_table_shows_its_interval_width(cli_run):
+    _, out, run = cli_run
+    table = orjson.loads(out.read_bytes())
+    lo, hi = table["overall"]["S_ci"]
+    # The table's lines are as before; the width line follows them, then the "wrote" line.
+    lines = run.stdout.splitlines()
+    assert lines[:-2] == to_text(table).splitlines()
+    assert lines[-2] == f"S 95% CI width: {hi - lo:.1f} points ({lo:.1f}–{hi:.1f}%, n = 2)"
+    assert lines[-1].startswith(f"wrote {out}")
+    # Two episodes: a warning on stderr names the count and the interval's width.
+    assert run.stderr.strip() == small_table_warning(table)
+    assert "only 2 episodes" in run.stderr and f"{hi - lo:.1f} points wide" in run.stderr
+
+
 def test_logs_metrics_equals_eval_table(cli_run, tmp_path):
-    root, out = cli_run
+    root, out, _ = cli_run
     again = tmp_path / "from_logs.json"
     assert main(["logs", "metrics", str(root / "logs"), "--out", str(again)]) == 0
     assert again.read_bytes() == out.read_bytes()

@@ -7,8 +7,10 @@ import pytest
 
 from curate.evaluation.metrics import (
     TABLE_KEYS,
+    ci_width_line,
     episode_result,
     make_table,
+    small_table_warning,
     summarize,
     to_markdown,
     to_text,
@@ -109,3 +111,19 @@ def test_per_object_rates_and_episode_records():
     assert "ycb/o0" in to_text(t)
     single = make_table(RESULTS, policy="p", manifest="m", split="all", seed=0)
     assert "| object |" not in to_markdown(single)
+
+
+def test_interval_width_line_and_small_table_warning():
+    t = make_table(RESULTS, policy="passive", manifest="m", split="test", seed=0)
+    assert ci_width_line(t) == "S 95% CI width: 65.2 points (23.1–88.2%, n = 5)"
+    assert small_table_warning(t) == (
+        "warning: only 5 episodes (a 95% Wilson interval of S 65.2 points wide); S is not "
+        "comparable between policies below 30 episodes (--episodes, --episodes-per-object)")
+    # 30 episodes or more: no warning, the width line still.
+    big = make_table([res(k, "ycb", k % 2 == 0) for k in range(30)], policy="p", manifest="m",
+                     split="test", seed=0)
+    assert small_table_warning(big) is None
+    assert ci_width_line(big) == "S 95% CI width: 33.7 points (33.2–66.8%, n = 30)"
+    empty = make_table([], policy="p", manifest="m", split="test", seed=0)
+    assert ci_width_line(empty) == "S 95% CI width: – (no episodes)"
+    assert small_table_warning(empty).startswith("warning: only 0 episodes (no interval)")

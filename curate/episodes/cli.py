@@ -146,12 +146,13 @@ def run_logs(args: argparse.Namespace) -> int:
         return 0
     if cmd == "metrics":
         from curate.episodes.reader import results_from_logs
-        from curate.evaluation.metrics import make_table, to_text, write_table
+        from curate.evaluation.metrics import ci_width_line, make_table, to_text, write_table
 
         results, run = results_from_logs(paths)
         table = make_table(results, policy=run.get("policy", ""), manifest=run.get("manifest", ""),
                            split=run.get("split", ""), seed=run.get("run_seed"))
         print(to_text(table))
+        print(ci_width_line(table))
         if args.out:
             written = write_table(table, Path(args.out))
             print("wrote " + ", ".join(map(str, written)))

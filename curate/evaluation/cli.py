@@ -7,7 +7,9 @@ object to :func:`curate.evaluation.eval.evaluate` or :func:`~curate.evaluation.e
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+from typing import Any
 
 from curate.errors import CurateError
 from curate.evaluation.eval import (
@@ -73,7 +75,7 @@ def configure_eval(p: argparse.ArgumentParser) -> None:
 
 def run_eval(args: argparse.Namespace) -> int:
     from curate.cliutil import dataclass_from_args
-    from curate.evaluation.metrics import to_text, write_table
+    from curate.evaluation.metrics import ci_width_line, to_text, write_table
 
     cls = _env_config_cls()
     policies = list(dict.fromkeys(args.policy))
@@ -113,7 +115,9 @@ def run_eval(args: argparse.Namespace) -> int:
             for t in tables:
                 print(f"{pol}: {summary['field']} = {t['sweep']['value']}")
                 print(to_text(t))
+                print(ci_width_line(t))
                 print()
+        _warn_small([t for tables in runs.values() for t in tables])
         print(f"wrote {out_dir / f'sweep-{args.sweep}.json'}")
         return 0
     table, _ = evaluate(args.manifest, args.split, objs[policies[0]], config=configs[policies[0]],
@@ -124,5 +128,19 @@ def run_eval(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else log_dir / "table.json"
     paths = write_table(table, out)
     print(to_text(table))
+    print(ci_width_line(table))
+    _warn_small([table])
     print("wrote " + ", ".join(map(str, paths)) + (f"; logs in {log_dir}" if args.log else ""))
     return 0
+
+
+def _warn_small(tables: list[dict[str, Any]]) -> None:
+    """One warning on stderr for the smallest of ``tables`` if it is under 30 episodes (the
+    tables of a sweep share their episodes, so one warning says it for all)."""
+    from curate.evaluation.metrics import small_table_warning
+
+    if not tables:
+        return
+    msg = small_table_warning(min(tables, key=lambda t: t["overall"]["n"]))
+    if msg:
+        print(msg, file=sys.stderr)

@@ -169,6 +169,40 @@ def to_text(table: Mapping[str, Any]) -> str:
     return "\n".join(out)
 
 
+SMALL_TABLE_EPISODES = 30
+"""Below this many episodes ``curate eval`` warns: S's 95% interval is then about a third of the
+scale wide or more (33.7 points at 15 of 30, 65.8 at 2 of 2), too wide to tell most policies
+apart."""
+
+
+def ci_width(row: Mapping[str, Any]) -> float | None:
+    """The width of a row's 95% Wilson interval of S, in percentage points (None without one)."""
+    ci = row.get("S_ci")
+    return None if ci is None else float(ci[1]) - float(ci[0])
+
+
+def ci_width_line(table: Mapping[str, Any]) -> str:
+    """The line ``curate eval`` prints under the table: how wide S's 95% interval is overall."""
+    row = table["overall"]
+    width = ci_width(row)
+    if width is None:
+        return "S 95% CI width: – (no episodes)"
+    return f"S 95% CI width: {width:.1f} points ({_fmt_ci(row['S_ci'])}%, n = {row['n']})"
+
+
+def small_table_warning(table: Mapping[str, Any], min_episodes: int = SMALL_TABLE_EPISODES) -> str | None:
+    """A warning for a table of fewer than ``min_episodes`` episodes, naming the count and the
+    width of S's 95% Wilson interval; None for a table large enough."""
+    row = table["overall"]
+    n = int(row["n"])
+    if n >= min_episodes:
+        return None
+    width = ci_width(row)
+    wide = "no interval" if width is None else f"a 95% Wilson interval of S {width:.1f} points wide"
+    return (f"warning: only {n} episode{'' if n == 1 else 's'} ({wide}); S is not comparable "
+            f"between policies below {min_episodes} episodes (--episodes, --episodes-per-object)")
+
+
 def plot_table(table: Mapping[str, Any], path: Path) -> Path:
     """Bar chart PNG: S (with its Wilson interval as error bars), GwL and GtL (%) per dataset,
     and Q1 on a second panel."""
