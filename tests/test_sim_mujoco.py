@@ -55,6 +55,59 @@ def _check_export(manifest, tmp_path, at_least: int) -> None:
         assert np.allclose(m.geom_friction[hulls[0]], [0.2, 0.0, 0.001])
     every = mujoco.MjModel.from_xml_path(str(out / "objects.xml"))
     assert every.nbody == len(entries) + 1
+    _check_scene(out, index, entries)
+
+
+def _check_scene(out, index: dict, entries: dict) -> None:
+    """``scene.xml`` stands up: with the bench's settings, over 1 s of simulated time every
+    object stays within 1 mm of its resting height (and in xy), touching nothing but the
+    floor, and the pin gripper beside them holds still."""
+    m = mujoco.MjModel.from_xml_path(str(out / index["scene"]))
+    assert m.opt.timestep == pytest.approx(1 / 480) and m.opt.impratio == 10
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and m.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    assert m.nu == 33 and m.nlight == 2  # the 4x4 pin gripper's 32 pins and its lift
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    names = [o["name"] for o in index["objects"]]
+    start = {n: d.body(n).xpos.copy() for n in names}
+    for o in index["objects"]:
+        assert start[o["name"]][2] == pytest.approx(entries[o["id"]]["resting_pose"]["position"][2], abs=1e-12)
+    for _ in range(round(1.0 / m.opt.timestep)):
+        mujoco.mj_step(m, d)
+    assert d.time == pytest.approx(1.0)
+    for n in names:
+        moved = d.body(n).xpos - start[n]
+        assert abs(moved[2]) < 0.001 and np.hypot(*moved[:2]) < 0.001, (n, moved)
+    floor = m.geom("floor").id
+    assert d.ncon > 0 and all(floor in c.geom for c in d.contact[:d.ncon])
+    assert abs(d.joint("lift").qpos[0]) < 1e-6
+    assert np.abs([d.joint(f"pin_{i}").qpos[0] for i in range(32)]).max() < 1e-6
+
+
+def test_scene_stands_and_each_object_file_includes_into_a_scene(manifest, tmp_path):
+    from curate.cli import main
+
+    out = tmp_path / "mjcf"
+    assert main(["export", "mjcf", str(manifest), "--out", str(out)]) == 0
+    index = json.loads((out / "index.json").read_text())
+    entries = {o["id"]: o for o in json.loads(manifest.read_text())["objects"]}
+    _check_scene(out, index, entries)
+    for o in index["objects"]:
+        text = (out / o["file"]).read_text()
+        include = f'<include file="{o["file"]}"/>'
+        assert include in text.split("-->")[0]  # the comment at the top says how
+        mujoco.MjModel.from_xml_path(str(out / o["file"]))  # still loads on its own
+        # Done as the comment says, in a scene of one's own saved beside it: it stands.
+        own = out / f"own-{o['name']}.xml"
+        own.write_text('<mujoco><worldbody><geom name="ground" type="plane" size="1 1 0.1"/>'
+                       f"</worldbody>{include}</mujoco>")
+        m = mujoco.MjModel.from_xml_path(str(own))
+        d = mujoco.MjData(m)
+        for _ in range(250):
+            mujoco.mj_step(m, d)
+        rest = entries[o["id"]]["resting_pose"]["position"]
+        assert abs(d.body(o["name"]).xpos[2] - rest[2]) < 0.001, o["id"]
 
 
 def test_every_object_exports_and_loads_with_its_mass_and_inertia(small_manifest, tmp_path):

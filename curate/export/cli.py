@@ -10,10 +10,12 @@ FORMATS = ("mjcf", "onnx")
 
 def configure_export(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="format", metavar="FORMAT", required=True)
-    m = sub.add_parser("mjcf", help="MuJoCo MJCF: one file per object, objects.xml, the grippers",
+    m = sub.add_parser("mjcf", help="MuJoCo MJCF: one file per object, objects.xml, scene.xml, the grippers",
                        description="Write one MJCF per object (mass, COM and full inertia from the "
-                       "manifest, one mesh geom per verified hull), an objects.xml to include, and "
-                       "the pin grippers (3x3, 4x4, 5x5) and the WSG50 (docs/sim2sim.md).")
+                       "manifest, one mesh geom per verified hull), an objects.xml to include, a "
+                       "scene.xml that stands up (floor, lights, the pin gripper, every object at "
+                       "rest, the bench's MuJoCo settings), and the pin grippers (3x3, 4x4, 5x5) "
+                       "and the WSG50 (docs/sim2sim.md).")
     m.add_argument("manifest", metavar="MANIFEST", help="manifest JSON built by `curate build`")
     m.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     m.add_argument("--split", default="all", help="objects to export: all (default), a split name, or tag:NAME")
@@ -38,6 +40,7 @@ def run_export(args: argparse.Namespace) -> int:
 
     res = export_manifest(args.manifest, args.out, ContactSettings(condim=args.condim), split=args.split)
     print(f"wrote {len(res.objects)} objects, objects.xml and {len(res.grippers)} grippers to {res.out_dir}")
+    print(f"wrote {res.out_dir / res.scene}: a floor, lights, the pin gripper and every object at rest")
     return 0
 
 

@@ -110,17 +110,22 @@ def object_assets_xml(prefix: str, hull_files: list[str], visual_file: str | Non
 
 def object_body_xml(
     prefix: str, entry: dict[str, Any], n_hulls: int, pos: Any, quat_xyzw: Any,
-    contact: ContactSettings, visual: bool = True, indent: str = "    ",
+    contact: ContactSettings, visual: bool = True, indent: str = "    ", contact_params: str = "",
 ) -> str:
-    """One free body ``<prefix>`` at ``pos``/``quat_xyzw`` (the object frame in the world)."""
+    """One free body ``<prefix>`` at ``pos``/``quat_xyzw`` (the object frame in the world).
+
+    ``contact_params`` (``solref``/``solimp`` attributes, ``MujocoConfig.contact_params``)
+    goes on every hull; with ``priority`` 1 they are the parameters of the hull's contacts.
+    """
     fr = f"{_f(contact.sliding)} {_f(contact.torsional)} {_f(contact.rolling)}"
+    prio = f'priority="1" {contact_params}' if contact_params else 'priority="1"'
     lines = [f'{indent}<body name="{prefix}" pos="{_v(*pos)}" quat="{_v(*quat_wxyz(quat_xyzw))}">\n',
              f'{indent}  <freejoint name="{prefix}_free"/>\n',
              f"{indent}  {_inertial_xml(entry)}\n"]
     for i in range(n_hulls):
         lines.append(
             f'{indent}  <geom name="{prefix}_hull_{i}" type="mesh" mesh="{prefix}_hull_{i}" '
-            f'group="{OBJECT_GROUP}" contype="1" conaffinity="3" priority="1" condim="{contact.condim}" '
+            f'group="{OBJECT_GROUP}" contype="1" conaffinity="3" {prio} condim="{contact.condim}" '
             f'friction="{fr}" mass="0" rgba="0.9 0.6 0.3 0.5"/>\n')
     if visual:
         lines.append(

@@ -71,6 +71,19 @@ class MujocoConfig:
         if self.impratio < 1 or self.iterations < 1 or self.drive_stiffness_m <= 0:
             raise CurateError("mujoco impratio must be >= 1, iterations >= 1, drive_stiffness_m > 0")
 
+    def option_xml(self, timestep: float) -> str:
+        """The ``<option>`` line of a scene run with these settings at ``timestep`` seconds:
+        the bench's, and ``scene.xml``'s of ``curate export mjcf``."""
+        flags = '<flag multiccd="enable"/>' if self.multiccd else ""
+        return (f'  <option timestep="{mjcf._f(timestep)}" gravity="0 0 -9.81" '
+                f'integrator="{self.integrator}" solver="{self.solver}" cone="{self.cone}" '
+                f'impratio="{mjcf._f(self.impratio)}" iterations="{self.iterations}" '
+                f'noslip_iterations="{self.noslip_iterations}">{flags}</option>\n')
+
+    def contact_params(self) -> str:
+        """The ``solref`` and ``solimp`` attributes of the object's contacts."""
+        return f'solref="{mjcf._v(*self.solref)}" solimp="{mjcf._v(*self.solimp)}"'
+
 
 def scene_xml(entry: dict[str, Any], hull_files: list[str], spec: Any, physics: Any,
               drive_force_n: float, cfg: MujocoConfig) -> str:
@@ -92,11 +105,10 @@ def scene_xml(entry: dict[str, Any], hull_files: list[str], spec: Any, physics: 
     # simulated: those contacts get all six dimensions whatever cfg.condim says.
     condim = 6 if (pin_roll > 0 or pin_spin > 0) else cfg.condim
     contact = mjcf.ContactSettings(sliding=pins[0], torsional=pins[1], rolling=pins[2], condim=condim)
-    sr = f'solref="{mjcf._v(*cfg.solref)}" solimp="{mjcf._v(*cfg.solimp)}"'
-    flags = '<flag multiccd="enable"/>' if cfg.multiccd else ""
+    sr = cfg.contact_params()
     base = (physics.grasp_xy[0], physics.grasp_xy[1], spec.center_height_m)
-    body = mjcf.object_body_xml("object", entry, len(hull_files), (0, 0, 0), (0, 0, 0, 1), contact, visual=False)
-    body = body.replace('priority="1"', f'priority="1" {sr}')
+    body = mjcf.object_body_xml("object", entry, len(hull_files), (0, 0, 0), (0, 0, 0, 1), contact,
+                                visual=False, contact_params=sr)
     g = ground
     pairs = "".join(
         f'    <pair geom1="floor" geom2="object_hull_{i}" condim="{cfg.condim}" '
@@ -104,11 +116,8 @@ def scene_xml(entry: dict[str, Any], hull_files: list[str], spec: Any, physics: 
     return (
         '<mujoco model="curate-bench">\n'
         '  <compiler angle="radian" autolimits="true"/>\n'
-        f'  <option timestep="{mjcf._f(1.0 / physics.physics_hz)}" gravity="0 0 -9.81" '
-        f'integrator="{cfg.integrator}" solver="{cfg.solver}" cone="{cfg.cone}" '
-        f'impratio="{mjcf._f(cfg.impratio)}" iterations="{cfg.iterations}" '
-        f'noslip_iterations="{cfg.noslip_iterations}">{flags}</option>\n'
-        "  <asset>\n" + mjcf.object_assets_xml("object", hull_files, None) + "  </asset>\n"
+        + cfg.option_xml(1.0 / physics.physics_hz)
+        + "  <asset>\n" + mjcf.object_assets_xml("object", hull_files, None) + "  </asset>\n"
         "  <worldbody>\n"
         '    <geom name="floor" type="plane" size="0 0 1" contype="0" conaffinity="0"/>\n'
         + body + mjcf.gripper_body_xml(spec, base)
