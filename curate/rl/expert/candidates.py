@@ -111,6 +111,11 @@ def family(name: str) -> str:
     return "policy"
 
 
+def best_first(rows: list[dict[str, Any]]) -> list[str]:
+    """Candidates of one unit's rows, best first: held, then higher Q1, then shorter T."""
+    return [r["candidate"] for r in sorted(rows, key=lambda r: (not r["success"], -r["Q1"], r["T"], r["candidate"]))]
+
+
 def pattern_policy(press: np.ndarray, steps: int, name: str) -> Any:
     from curate.evaluation.scripted import PatternPolicy, PinPattern
 

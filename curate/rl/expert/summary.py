@@ -37,7 +37,7 @@ def _rates(units: dict[tuple[str, int], list[dict[str, Any]]], keys: list[tuple[
 
 def summarise(rows: list[dict[str, Any]], meta: dict[str, Any]) -> dict[str, Any]:
     """The numbers of ``summary.md`` from the table's rows and its ``expert.json``."""
-    from curate.rl.expert.table import _best
+    from curate.rl.expert.candidates import best_first
 
     units = _units(rows)
     keys = sorted(units)
@@ -50,7 +50,7 @@ def summarise(rows: list[dict[str, Any]], meta: dict[str, Any]) -> dict[str, Any
     fam = {r["candidate"]: r["family"] for r in rows}
     for k in keys:
         if any(r["success"] for r in units[k]):
-            w = _best(units[k])[0]
+            w = best_first(units[k])[0]
             winners["pattern:search" if w.startswith("pattern:") else w] += 1
             families[fam[w]] += 1
     wall = sum(s["wall_s"] for s in meta.get("stretches", []))

@@ -225,11 +225,6 @@ def SCHEMA() -> Any:  # noqa: N802 (a constant, built lazily so pyarrow loads on
 
 
 # --------------------------------------------------------------------------- planning
-def _best(rows: list[dict[str, Any]]) -> list[str]:
-    """Candidates of one unit, best first: held, then higher Q1, then shorter T."""
-    return [r["candidate"] for r in sorted(rows, key=lambda r: (not r["success"], -r["Q1"], r["T"], r["candidate"]))]
-
-
 def plan(cfg: ExpertConfig, ids: list[str], names: list[str], done: dict[tuple, dict[str, Any]],
          phase: str) -> list[tuple[str, tuple[str, int, float, int], Any]]:
     """The tasks of one phase that the table does not hold yet.
@@ -237,7 +232,7 @@ def plan(cfg: ExpertConfig, ids: list[str], names: list[str], done: dict[tuple, 
     ``first``: every candidate at unit 0 (every unit without halving); ``rest``: with halving,
     each object's best ``keep`` at units 1..; ``search``: the pattern search on every unit that
     no candidate held."""
-    from curate.rl.expert.candidates import expand
+    from curate.rl.expert.candidates import best_first, expand
 
     tasks = []
     for oid in ids:
@@ -254,7 +249,7 @@ def plan(cfg: ExpertConfig, ids: list[str], names: list[str], done: dict[tuple, 
             todo = names
             if phase == "rest":
                 at0 = [r for k, r in done.items() if k[0] == oid and k[1] == 0 and not k[2].startswith("pattern:")]
-                todo = _best(at0)[: cfg.keep]
+                todo = best_first(at0)[: cfg.keep]
             tasks += [("run", unit, n) for n in todo if (oid, j, n) not in done]
     return tasks
 
