@@ -105,8 +105,8 @@ def run_set(key: str, cfg: Any, args: argparse.Namespace) -> dict[str, Any]:
         ko = kp + sum(1 for k in keep if k in rescued)
         sc = {k for k in rescued if k in keep and any(k in held[c] for c in names if c.startswith("scripted:"))}
         return {"episodes": n, "passive_S": round(100 * kp / n, 1), "oracle_S": round(100 * ko / n, 1),
-                "passive_ci": [round(x, 1) for x in wilson_interval(kp, n)],
-                "oracle_ci": [round(x, 1) for x in wilson_interval(ko, n)],
+                "passive_ci": [round(100 * x, 1) for x in wilson_interval(kp, n)],
+                "oracle_ci": [round(100 * x, 1) for x in wilson_interval(ko, n)],
                 "gain_points": round(100 * (ko - kp) / n, 1), "passive_lost": n - kp,
                 "rescued": ko - kp, "rescued_by_scripted": len(sc),
                 "oracle_scripted_only_S": round(100 * (kp + len(sc)) / n, 1)}

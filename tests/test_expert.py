@@ -118,3 +118,17 @@ def test_expert_table_resume_and_summary(manifest, tmp_path, capsys):
     assert main(args + ["--resume"]) == 0
     meta = json.loads((out / "expert.json").read_text())
     assert len(meta["stretches"]) == 2 and meta["stretches"][1]["episodes"] == 0
+
+
+def test_summary_rates_are_percent():
+    from curate.rl.expert.summary import summarise
+
+    rows = [{"object": f"o{i}", "yaw_index": 0, "dataset": "d", "candidate": c, "family": "x",
+             "success": ok, "Q1": 0.1, "T": 1.0}
+            for i in range(4) for c, ok in (("passive", i < 2), ("scripted:all-2", i < 3))]
+    s = summarise(rows, {"stretches": [{"wall_s": 60.0, "workers": 2}]})
+    assert s["all"]["passive_S"] == 50.0 and s["all"]["oracle_S"] == 75.0
+    lo, hi = s["all"]["passive_ci"]
+    assert 10 < lo < 50 < hi < 95
+    assert s["coverage"] == {"objects": 4, "held_at_every_yaw": 3, "held_at_some_yaw": 0, "held_at_none": 1}
+    assert s["episodes_per_core_minute"] == 4.0

@@ -30,8 +30,8 @@ def _rates(units: dict[tuple[str, int], list[dict[str, Any]]], keys: list[tuple[
         return {"units": 0}
     return {"units": n, "passive_S": round(100 * kp / n, 1), "oracle_S": round(100 * ko / n, 1),
             "oracle_no_search_S": round(100 * ks / n, 1),
-            "passive_ci": [round(x, 1) for x in wilson_interval(kp, n)],
-            "oracle_ci": [round(x, 1) for x in wilson_interval(ko, n)],
+            "passive_ci": [round(100 * x, 1) for x in wilson_interval(kp, n)],
+            "oracle_ci": [round(100 * x, 1) for x in wilson_interval(ko, n)],
             "passive_lost": n - kp, "rescued": ko - kp}
 
 
