@@ -3,9 +3,10 @@
 # build of torch, then the package itself. Idempotent; re-running only checks.
 #   bash setup.sh          runtime dependencies
 #   bash setup.sh --lock   rewrite setup.lock and setup-dev.lock (after a pyproject.toml change)
-#   bash setup.sh --dev    plus test tools (pytest, ruff; onnx and onnxscript for the ONNX export
-#                          test), Ray (the curate[ray] extra, so its test runs) and headless
-#                          Chromium for the gallery test
+#   bash setup.sh          (onnx, onnxscript and onnxruntime for the ONNX student, pyarrow for
+#                          the expert's table are runtime dependencies)
+#   bash setup.sh --dev    plus test tools (pytest, ruff), Ray (the curate[ray] extra, so its test
+#                          runs) and headless Chromium for the gallery test
 set -euo pipefail
 cd "$(dirname "$0")"
 DEV=0; LOCK_ONLY=0
@@ -193,7 +194,7 @@ PYEOF
   # torch 7.6 s and torch._dynamo (which the first torch.optim optimizer imports) 8.6 s, against
   # 16.5 s for the rest together; nothing in the second list imports torch.
   IMPORTS_A=(torch torch._dynamo safetensors.torch)
-  IMPORTS_B=(onnx onnxscript scipy.spatial scipy.optimize matplotlib.pyplot PIL.Image pybullet coacd trimesh mcap
+  IMPORTS_B=(onnx onnxscript onnxruntime pyarrow.parquet scipy.spatial scipy.optimize matplotlib.pyplot PIL.Image pybullet coacd trimesh mcap
              mujoco gymnasium ray jsonschema websockets foxglove pytest xdist curate.cli open3d)
   import_compile a "${IMPORTS_A[@]}" & c1=$!
   import_compile b "${IMPORTS_B[@]}" & c2=$!

@@ -145,3 +145,58 @@ def test_a_folder_that_is_not_a_student_is_refused_by_name(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "curate export: error:" in err and str(sac) in err and "not a student" in err
     assert not (tmp_path / "x.onnx").exists() and not (tmp_path / "x.onnx.json").exists()
+
+
+COMMITTED_STUDENTS = sorted(p.name for p in (REPO / "policies").glob("*-student") if (p / "policy.safetensors").is_file())
+
+
+def _recorded_observations(student, manifest: Path, steps: int = 4) -> list[dict[str, np.ndarray]]:
+    """Student observations as the env gives them, recorded along one real episode of the
+    student on each object (what a robot's loop would feed the graph)."""
+    import dataclasses
+
+    from curate.sim.env import EnvConfig, PinPressionEnv
+
+    cfg = EnvConfig(**{k: v for k, v in student.env_overrides.items()
+                       if k in {f.name for f in dataclasses.fields(EnvConfig)}})
+    env = PinPressionEnv(manifest, split="all", config=cfg)
+    out = []
+    try:
+        for oid in env.object_ids:
+            obs, _ = env.reset(seed=5, options={"object": oid})
+            student.reset(0)
+            for _ in range(steps):
+                out.append({k: np.array(v) for k, v in obs.items()})
+                obs, _, done, _, _ = env.step(student.act(obs))
+                if done:
+                    break
+    finally:
+        env.close()
+    return out
+
+
+@pytest.mark.parametrize("name", COMMITTED_STUDENTS)
+def test_committed_students_run_in_onnxruntime(name, tmp_path, monkeypatch):
+    """Each committed student, exported as a user would, gives torch's actions in onnxruntime
+    on recorded observations, within 1e-5."""
+    import onnxruntime as ort
+    import simkit
+
+    from curate.export.onnx import export_onnx
+    from curate.rl.student import load_student
+
+    folder = REPO / "policies" / name
+    out = tmp_path / f"{name}.onnx"
+    export_onnx(folder, out)
+    student = load_student(folder)
+    monkeypatch.setenv("CURATE_CACHE_DIR", str(tmp_path / "cache"))
+    recorded = _recorded_observations(student, simkit.primitive_manifest(tmp_path / "objects"))
+    assert len(recorded) >= 4
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    names = [i.name for i in session.get_inputs()]
+    assert names == [n for n in ("depth", "rgb", "pins", "stage", "step") if n in names]
+    worst = 0.0
+    for obs in recorded:
+        _, action = session.run(None, {k: obs[k][None] for k in names})
+        worst = max(worst, float(np.abs(action[0] - student.act(obs)).max()))
+    assert worst < TOL, f"{name}: onnxruntime differs from torch by {worst:.2e}"

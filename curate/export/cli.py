@@ -25,7 +25,7 @@ def configure_export(p: argparse.ArgumentParser) -> None:
                        description="Write the student's network and action mapping as one ONNX graph "
                        "(inputs depth[, rgb], pins, stage, step; outputs raw, action; a dynamic batch "
                        "axis) and FILE.json beside it with the input layout, units and camera "
-                       "(docs/student.md, ONNX). Needs the onnx extra: pip install -e '.[onnx]'.")
+                       "(docs/student.md, ONNX). bash setup.sh installs onnx, onnxscript and onnxruntime.")
     o.add_argument("policy", metavar="STUDENT", help="a student folder, e.g. policies/NAME-student")
     o.add_argument("--out", required=True, metavar="FILE", help="the .onnx file to write (FILE.json goes beside it)")
     o.add_argument("--check", action=argparse.BooleanOptionalAction, default=True,

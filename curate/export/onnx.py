@@ -2,7 +2,7 @@
 
 The graph is ``StudentNet.forward`` followed by ``StudentNet.to_action``, exported with
 ``torch.onnx.export(..., dynamo=True)`` (the torch.export-based exporter; it needs the ``onnx``
-and ``onnxscript`` packages, the ``curate[onnx]`` extra). It takes the student observation's
+and ``onnxscript`` packages, core dependencies of curate). It takes the student observation's
 arrays as the env gives them, batched (the normalisation is inside the graph), and gives two
 outputs: ``raw`` (the network's logits) and ``action`` (the env action). Beside ``FILE.onnx``
 goes ``FILE.onnx.json``, the input layout a robot needs (names, shapes, dtypes, units, the camera
@@ -228,7 +228,7 @@ def _export_program(module: Any, args: tuple[Any, ...], names: list[str]) -> Any
                                      output_names=list(OUTPUTS),
                                      dynamic_shapes={k: {0: batch} for k in names}, verbose=False)
     except ImportError as e:
-        raise CurateError(f"ONNX export needs the onnx and onnxscript packages: pip install -e '.[onnx]' ({e})") from e
+        raise CurateError(f"ONNX export needs the onnx and onnxscript packages, which bash setup.sh installs (pip install -e . in a venv of your own) ({e})") from e
     finally:
         reg.setLevel(level)
 
@@ -255,7 +255,7 @@ def export_onnx(student: Any, path: str | Path, check: bool = True) -> OnnxExpor
         import onnx
         import onnxscript  # noqa: F401  (torch.onnx's dynamo exporter imports it)
     except ImportError as e:
-        raise CurateError(f"ONNX export needs the onnx and onnxscript packages: pip install -e '.[onnx]' ({e})") from e
+        raise CurateError(f"ONNX export needs the onnx and onnxscript packages, which bash setup.sh installs (pip install -e . in a venv of your own) ({e})") from e
     import torch
 
     from curate.fileio import atomic_write_bytes, sha256_file
