@@ -1,10 +1,9 @@
 #!/usr/bin/env bash
 # Set up curate on a fresh Debian machine: system libraries, a virtual environment, the CPU
 # build of torch, then the package itself. Idempotent; re-running only checks.
-#   bash setup.sh          runtime dependencies
+#   bash setup.sh          runtime dependencies (onnx, onnxscript and onnxruntime for the ONNX
+#                          student and pyarrow for the expert's table among them)
 #   bash setup.sh --lock   rewrite setup.lock and setup-dev.lock (after a pyproject.toml change)
-#   bash setup.sh          (onnx, onnxscript and onnxruntime for the ONNX student, pyarrow for
-#                          the expert's table are runtime dependencies)
 #   bash setup.sh --dev    plus test tools (pytest, ruff), Ray (the curate[ray] extra, so its test
 #                          runs) and headless Chromium for the gallery test
 set -euo pipefail
