@@ -132,3 +132,11 @@ def test_summary_rates_are_percent():
     assert 10 < lo < 50 < hi < 95
     assert s["coverage"] == {"objects": 4, "held_at_every_yaw": 3, "held_at_some_yaw": 0, "held_at_none": 1}
     assert s["episodes_per_core_minute"] == 4.0
+
+
+def test_docs_list_every_strategy():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "expert.md").read_text()
+    missing = [n for n in LIBRARY if f"`{n}`" not in text]
+    assert not missing, f"docs/expert.md does not list {missing}"
