@@ -263,9 +263,11 @@ def _errors(rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
         if len(have) == len(names):
             res[f"sse_{wsg}"] = round(sum(c["sq_err"] for c in have), 1)
             res[f"fits_{wsg}"] = all(c["fisher_p"] >= 0.05 for c in have)
+    # "Keeps passive where it is": today's passive is the row that agrees with the paper, so a
+    # reading must not move it, paired on the same episodes (exact McNemar p >= 0.05 on each
+    # dataset). Its distance from the paper's passive is in the squared error.
     passive = [rows[c] for c in ("ycb/passive", "kit/passive") if c in rows]
-    res["passive_kept"] = bool(passive) and all(
-        c["fisher_p"] >= 0.05 and c.get("vs_default", {}).get("p", 1.0) >= 0.05 for c in passive)
+    res["passive_kept"] = bool(passive) and all(c.get("vs_default", {}).get("p", 1.0) >= 0.05 for c in passive)
     return res
 
 
