@@ -234,21 +234,27 @@ def plan(cfg: ExpertConfig, ids: list[str], names: list[str], done: dict[tuple, 
     no candidate held."""
     from curate.rl.expert.candidates import best_first, expand
 
-    tasks = []
+    by_unit: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for (oid, j, _c), r in done.items():
+        by_unit.setdefault((oid, j), []).append(r)
+    spec = expand(cfg.candidates)[1] if phase == "search" else None
+    tasks: list[tuple[str, tuple[str, int, float, int], Any]] = []
     for oid in ids:
-        js = range(cfg.yaws) if (phase == "first" and cfg.keep == 0) or phase == "search" else (
-            [0] if phase == "first" else range(1, cfg.yaws))
+        if phase == "search" or (phase == "first" and cfg.keep == 0):
+            js: range | list[int] = range(cfg.yaws)
+        else:
+            js = [0] if phase == "first" else range(1, cfg.yaws)
         for j in js:
             unit = (oid, j, unit_yaw(cfg.seed, oid, j, cfg.yaw_range_deg), unit_seed(cfg.seed, oid, j))
+            rows = by_unit.get((oid, j), [])
             if phase == "search":
-                held = [r for k, r in done.items() if k[0] == oid and k[1] == j and r["success"]]
-                spec = expand(cfg.candidates)[1]
-                if not held and spec is not None and (oid, j, "pattern:search-000") not in done:
+                if spec is not None and not any(r["success"] for r in rows) \
+                        and (oid, j, "pattern:search-000") not in done:
                     tasks.append(("search", unit, spec))
                 continue
             todo = names
             if phase == "rest":
-                at0 = [r for k, r in done.items() if k[0] == oid and k[1] == 0 and not k[2].startswith("pattern:")]
+                at0 = [r for r in by_unit.get((oid, 0), []) if not r["candidate"].startswith("pattern:")]
                 todo = best_first(at0)[: cfg.keep]
             tasks += [("run", unit, n) for n in todo if (oid, j, n) not in done]
     return tasks
