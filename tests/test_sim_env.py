@@ -241,6 +241,27 @@ class _OpenLift:
         return np.concatenate([np.zeros(32), [1.0, 1.0]]).astype(np.float32)
 
 
+def test_exit_check_does_not_depend_on_what_looked_before_it(manifest):
+    """The reach bound reads the gripper's boxes after forward kinematics, so a ``snapshot()``
+    between physics steps (the log's /motion ticks; a replay's every tick) does not move it,
+    and a replay stops at the tick its run stopped at."""
+    env = PinPressionEnv(manifest, split="all", config=EnvConfig(early_exit=False))
+    env.reset(seed=7, options={"object": env.object_ids[0]})
+    pairs = []
+
+    def look(e):
+        before = e._engine.reach_gap()
+        e.snapshot()
+        pairs.append((before, e._engine.reach_gap()))
+
+    env.physics_hook = look
+    env.step(_OpenLift().act(None))
+    env.close()
+    rising = [b for b, _ in pairs]
+    assert len(set(rising)) > 10  # the gripper rose during these ticks
+    assert all(a == b for a, b in pairs)
+
+
 @pytest.mark.parametrize("policy", ["open-lift", "passive"])
 def test_early_exit_gives_the_exact_outcome(manifest, policy):
     """A certain failure stops early and reports what the full lift reports; a held object

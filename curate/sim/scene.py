@@ -357,7 +357,13 @@ def reach_gap(scene: Scene) -> float:
     energy = 0.5 * m * float(v @ v) + 0.5 * inertia * float(w @ w)
     reach = float(com[2]) + r + energy / (m * 9.81)
     # Links 0.. are the palm (fingers) and the pins or jaws; the fixed mount (-1) has no
-    # collision shape, and its box would pin the bottom at the start height.
+    # collision shape, and its box would pin the bottom at the start height. The links' boxes
+    # follow their world transforms, which a step leaves as they were before it moved the
+    # joints and which forward kinematics (``palm_pose``, so every ``snapshot()``) brings up to
+    # date: without it here, the exit's tick would depend on whether something had looked
+    # since the last step (a log's /motion ticks, a replay's every tick), and a replay of a
+    # logged episode would stop at another tick than the run it replays.
+    p.getLinkState(scene.gripper, scene.lift_joint, computeForwardKinematics=1, physicsClientId=c)
     bottom = min(p.getAABB(scene.gripper, link, physicsClientId=c)[0][2]
                  for link in range(p.getNumJoints(scene.gripper, physicsClientId=c)))
     return float(bottom) - reach
