@@ -60,3 +60,18 @@ def test_a_banner_on_fd_1_buffered_by_c_stdio_is_dropped_too():
                          text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == ["before", "c-before", "1", "after"]
+
+
+POOL = """
+from curate.build.backends import LOCAL, map_unordered
+print(sorted(map_unordered(abs, [-1, -2], 1, None, (), LOCAL)))
+"""
+
+
+def test_the_pools_fork_server_loads_pybullet_quietly():
+    # The fork server is a fresh interpreter that preloads pybullet for every worker it forks.
+    run = subprocess.run([sys.executable, "-c", POOL], env=child_env(), cwd=REPO, capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["[1,", "2]"]
+    assert "pybullet build time" not in run.stdout + run.stderr

@@ -30,7 +30,7 @@ class Task:
 _status_queue: Any = None
 
 WORKER_PRELOAD = ("curate.build.pipeline", "curate.mesh.decompose.measure", "curate.sim.env",
-                  "open3d", "trimesh", "scipy.spatial", "pybullet")
+                  "open3d", "trimesh", "scipy.spatial", "curate.sim.preload")
 """What the fork server imports once, so that each worker starts with it loaded: the build's
 stages and the env. torch joins it when the parent has imported torch (a learned policy, the
 trainer's rollouts); a build never needs it."""
