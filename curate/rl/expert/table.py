@@ -312,7 +312,9 @@ def run_expert(cfg: ExpertConfig, progress: bool = True) -> dict[str, Any]:
                                   "wall_s": round(time.time() - t0, 1), "episodes": len(done) - n0,
                                   "workers": cfg.workers})
         meta_path.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    return write_summary(out, list(done.values()), meta, ids, cfg)
+        # A stopped stretch (Ctrl-C, SIGTERM as KeyboardInterrupt) still leaves its summary.
+        summary = write_summary(out, list(done.values()), meta, ids, cfg)
+    return summary
 
 
 def configure_expert(p: argparse.ArgumentParser) -> None:
