@@ -140,3 +140,30 @@ def test_docs_list_every_strategy():
     text = (Path(__file__).resolve().parent.parent / "docs" / "expert.md").read_text()
     missing = [n for n in LIBRARY if f"`{n}`" not in text]
     assert not missing, f"docs/expert.md does not list {missing}"
+
+
+def test_sigterm_stops_a_stretch_with_its_record(manifest, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "t"
+    repo = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    proc = subprocess.Popen([sys.executable, "-c", "from curate.cli import main; raise SystemExit(main())", "expert",
+                             "--manifest", str(manifest), "--split", "all", "--yaws", "3", "--out", str(out),
+                             "--candidates", "library", "--workers", "1", "--no-progress"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    journal = out / "journal.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (journal.is_file() and journal.read_text().count("\n") >= 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    meta = json.loads((out / "expert.json").read_text())
+    assert meta["stretches"][0]["episodes"] >= 2
+    assert (out / "summary.md").is_file()

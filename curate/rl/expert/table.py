@@ -296,6 +296,7 @@ def run_expert(cfg: ExpertConfig, progress: bool = True) -> dict[str, Any]:
     done = {tuple(r[k] for k in KEY): r for r in table.load()}
     table.flush()
     t0, n0 = time.time(), len(done)
+    restore = _stop_on_signals()
     try:
         for phase in ("first", "rest", "search"):
             tasks = plan(cfg, ids, names, done, phase)
@@ -307,6 +308,7 @@ def run_expert(cfg: ExpertConfig, progress: bool = True) -> dict[str, Any]:
                 bar.update(1)
             bar.close()
     finally:
+        restore()
         table.flush()
         meta["stretches"].append({"started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t0)),
                                   "wall_s": round(time.time() - t0, 1), "episodes": len(done) - n0,
@@ -315,6 +317,30 @@ def run_expert(cfg: ExpertConfig, progress: bool = True) -> dict[str, Any]:
         # A stopped stretch (Ctrl-C, SIGTERM as KeyboardInterrupt) still leaves its summary.
         summary = write_summary(out, list(done.values()), meta, ids, cfg)
     return summary
+
+
+def _stop_on_signals() -> Any:
+    """Make SIGTERM, and SIGINT where the shell left it ignored (a background job), stop the
+    stretch as Ctrl-C does: the table is flushed and the stretch and summary written. Returns
+    the function that puts the old handlers back."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def stop(_signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    signal.signal(signal.SIGTERM, stop)
+    if old[signal.SIGINT] == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, stop)
+
+    def restore() -> None:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    return restore
 
 
 def configure_expert(p: argparse.ArgumentParser) -> None:
