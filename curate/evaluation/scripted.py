@@ -178,12 +178,21 @@ def random_patterns(n: int, seed: int = 0, n_pins: int = 32, max_off: float = 0.
     out = []
     for j in range(n):
         rng = np.random.default_rng(derive_seed(seed, "pin-pattern", str(j)))
-        q = rng.uniform(0.0, max_off)
-        off = rng.random(n_pins) < q
-        press = rng.uniform(0.0, max_press_m, n_pins)
-        steps = int(rng.integers(2, 4))
-        out.append(PinPattern(f"random-{seed}-{j:02d}", tuple(np.where(off, -1.0, press).round(5).tolist()), steps))
+        press, steps = draw_pattern(rng, n_pins, max_off, max_press_m)
+        out.append(PinPattern(f"random-{seed}-{j:02d}", tuple(press.round(5).tolist()), steps))
     return out
+
+
+def draw_pattern(rng: np.random.Generator, n_pins: int = 32, max_off: float = 0.5,
+                 max_press_m: float = 0.035) -> tuple[np.ndarray, int]:
+    """One random per-pin pattern: an off share uniform in [0, ``max_off``], each pin off with
+    it (press -1), else pressed uniform in [0, ``max_press_m``]; 2 or 3 ground steps.
+
+    Returns: press (n_pins,) float64 and the ground steps."""
+    q = rng.uniform(0.0, max_off)
+    off = rng.random(n_pins) < q
+    press = rng.uniform(0.0, max_press_m, n_pins)
+    return np.where(off, -1.0, press), int(rng.integers(2, 4))
 
 
 class PatternPolicy:

@@ -134,12 +134,12 @@ def search_patterns(rng: np.random.Generator, spec: SearchSpec,
     press from a Gaussian on the elite's mean and spread (at least 2 mm), ground steps from the
     elite's. The search stops at the first success. Yields (press, ground_steps, success, score)
     per episode."""
+    from curate.evaluation.scripted import draw_pattern
+
     tried: list[tuple[float, np.ndarray, int]] = []
     for i in range(spec.episodes):
         if i < spec.random or len(tried) < 4:
-            q = rng.uniform(0.0, 0.5)
-            press = np.where(rng.random(N_PINS) < q, -1.0, rng.uniform(0.0, MAX_PRESS_M, N_PINS))
-            steps = int(rng.integers(2, 4))
+            press, steps = draw_pattern(rng, N_PINS, 0.5, MAX_PRESS_M)
         else:
             elite = sorted(tried, key=lambda t: -t[0])[: max(2, len(tried) // 4)]
             ps = np.stack([e[1] for e in elite])
