@@ -118,6 +118,15 @@ def test_expert_table_resume_and_summary(manifest, tmp_path, capsys):
     assert main(args + ["--resume"]) == 0
     meta = json.loads((out / "expert.json").read_text())
     assert len(meta["stretches"]) == 2 and meta["stretches"][1]["episodes"] == 0
+    # A resume may change the candidates (each stretch records its own), not the episodes.
+    extra = args[:args.index("--candidates") + 1] + ["scripted:bottom1-2"] + args[args.index("--workers"):]
+    assert main([*extra, "--keep", "0", "--resume"]) == 0
+    meta = json.loads((out / "expert.json").read_text())
+    assert meta["stretches"][2]["candidates"] == ["scripted:bottom1-2"] and meta["stretches"][2]["episodes"] == 4
+    assert "stretch 3: scripted:bottom1-2, keep 0" in (out / "summary.md").read_text()
+    with pytest.raises(CurateError, match="yaws=2"):
+        run_expert(ExpertConfig(manifest=str(manifest), split="all", yaws=3, out=str(out), resume=True),
+                   progress=False)
 
 
 def test_summary_rates_are_percent():

@@ -285,8 +285,39 @@ def split_observation(obs: np.ndarray, grid: int = 4, max_steps: int = 11) -> di
     return out
 
 
+HOLDOUT_TENTHS = 1
+"""``SPLIT/val`` holds this many tenths of ``SPLIT``'s objects (by a hash of each id)."""
+
+
+def in_holdout(object_id: str) -> bool:
+    """Whether an object falls in the held-out slice of its split (``SPLIT/val``): a fixed
+    tenth of the ids, by a seeded hash of the id alone, so the slice does not move when other
+    objects are added or removed."""
+    from curate.seeding import derive_seed
+
+    return derive_seed(0, "holdout-slice", object_id) % 10 < HOLDOUT_TENTHS
+
+
 def select_objects(manifest: dict[str, Any], split: str, where: str) -> list[dict[str, Any]]:
-    """Entries of ``split``: ``all``, ``tag:NAME``, or a split name (``train``, ``test``, ...)."""
+    """Entries of ``split``, sorted by id:
+
+    - ``all``, ``tag:NAME``, or a split name (``train``, ``test``, ``unseen:pybullet``, ...);
+    - ``SPLIT/val`` and ``SPLIT/fit``: the held-out tenth of ``SPLIT`` (:func:`in_holdout`) and
+      the rest, for validating learners fitted on ``SPLIT/fit``;
+    - ``A+B``: the union of splits, each in the forms above (``unseen:pybullet+train/val``).
+    """
+    if "+" in split:
+        seen: dict[str, dict[str, Any]] = {}
+        for part in split.split("+"):
+            for o in select_objects(manifest, part, where):
+                seen.setdefault(o["id"], o)
+        return sorted(seen.values(), key=lambda o: o["id"])
+    if split.endswith(("/val", "/fit")):
+        base, _, side = split.rpartition("/")
+        chosen = [o for o in select_objects(manifest, base, where) if in_holdout(o["id"]) == (side == "val")]
+        if not chosen:
+            raise CurateError(f"{where}: no objects in split {split!r}")
+        return chosen
     objs = manifest.get("objects") or []
     if split == "all":
         chosen = list(objs)

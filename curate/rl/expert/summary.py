@@ -72,12 +72,32 @@ def summarise(rows: list[dict[str, Any]], meta: dict[str, Any]) -> dict[str, Any
     }
 
 
+def _candidates_by_stretch(stretches: list[dict[str, Any]], settings: dict[str, Any]) -> str:
+    """"library search:32, keep 0" when every stretch ran the same candidates, else the list of
+    each run of stretches with the same ones (stretches before the per-stretch record ran the
+    table's first settings)."""
+    def spec(st: dict[str, Any]) -> str:
+        c = st.get("candidates", settings["candidates"])
+        return f"{' '.join(c)}, keep {st.get('keep', settings['keep'])}"
+
+    runs: list[tuple[str, list[int]]] = []
+    for i, st in enumerate(stretches or [{}], 1):
+        if runs and runs[-1][0] == spec(st):
+            runs[-1][1].append(i)
+        else:
+            runs.append((spec(st), [i]))
+    if len(runs) == 1:
+        return runs[0][0]
+    return "; ".join(f"stretch{'es' if len(ix) > 1 else ''} {ix[0]}{f'–{ix[-1]}' if len(ix) > 1 else ''}: {sp}"
+                     for sp, ix in runs)
+
+
 def to_markdown(s: dict[str, Any], settings: dict[str, Any]) -> str:
     a = s["all"]
     lines = [f"# Expert table: {Path(settings['manifest']).name}, split {settings['split']}", "",
              f"{settings['yaws']} unit(s) per object (unit 0 at 0 deg, the others uniform in "
              f"±{settings['yaw_range_deg']:g} deg), seed {settings['seed']}, candidates "
-             f"{' '.join(settings['candidates'])}, keep {settings['keep']}.", "",
+             f"{_candidates_by_stretch(s['stretches'], settings)}.", "",
              "| rows | units | passive S | oracle S | oracle without search | rescued / lost |",
              "|---|---|---|---|---|---|"]
     for name, b in [("all", a), *s["per_dataset"].items()]:

@@ -33,6 +33,8 @@ from curate.errors import CurateError
 from curate.seeding import derive_seed
 
 KEY = ("object", "yaw_index", "candidate")
+EPISODE_SETTINGS = ("manifest", "split", "yaws", "yaw_range_deg", "seed")
+"""The settings that decide which episodes a table's rows are: a resume must keep them."""
 
 
 @dataclass
@@ -288,10 +290,16 @@ def run_expert(cfg: ExpertConfig, progress: bool = True) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {"stretches": []}
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("resume", "workers", "out")}
-    if meta.get("settings") and meta["settings"] != settings:
-        raise CurateError(f"{out}: its table was made with other settings ({meta['settings']}); "
-                          "use another --out")
-    meta["settings"] = settings
+    # What defines an episode must match; the candidates, the halving and --limit may change
+    # from one stretch to the next (a row is one candidate on one episode, whichever stretch
+    # ran it), and each stretch records its own.
+    old = meta.get("settings") or {}
+    differ = {k for k in EPISODE_SETTINGS if k in old and old[k] != settings[k]}
+    if differ:
+        raise CurateError(f"{out}: its table was made with other settings "
+                          f"({', '.join(f'{k}={old[k]!r}' for k in sorted(differ))}); use another --out")
+    if not old:
+        meta["settings"] = settings
     table = Table(out, cfg.shard_rows)
     done = {tuple(r[k] for k in KEY): r for r in table.load()}
     table.flush()
@@ -312,7 +320,8 @@ def run_expert(cfg: ExpertConfig, progress: bool = True) -> dict[str, Any]:
         table.flush()
         meta["stretches"].append({"started": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t0)),
                                   "wall_s": round(time.time() - t0, 1), "episodes": len(done) - n0,
-                                  "workers": cfg.workers})
+                                  "workers": cfg.workers, "candidates": list(cfg.candidates),
+                                  "keep": cfg.keep, "limit": cfg.limit})
         meta_path.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
         # A stopped stretch (Ctrl-C, SIGTERM as KeyboardInterrupt) still leaves its summary.
         summary = write_summary(out, list(done.values()), meta, ids, cfg)
