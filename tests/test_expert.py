@@ -176,3 +176,53 @@ def test_sigterm_stops_a_stretch_with_its_record(manifest, tmp_path):
     meta = json.loads((out / "expert.json").read_text())
     assert meta["stretches"][0]["episodes"] >= 2
     assert (out / "summary.md").is_file()
+
+
+def test_chooser_fits_cross_validates_loads_and_validates_paired(manifest, tmp_path):
+    from curate.rl.expert.chooser import ChooserPolicy, choose
+
+    cands = ["--candidates", "passive", "scripted:all-2", "scripted:bottom1-1-air2", "--workers", "1", "--no-progress"]
+    assert main(["expert", "--manifest", str(manifest), "--split", "train", "--yaws", "2",
+                 "--out", str(tmp_path / "fit"), *cands]) == 0
+    assert main(["expert", "--manifest", str(manifest), "--split", "test", "--yaws", "1",
+                 "--out", str(tmp_path / "val"), *cands]) == 0
+    out = tmp_path / "pol"
+    base = ["train-chooser", "--table", str(tmp_path / "fit"), "--val-table", str(tmp_path / "val"),
+            "--epochs", "30", "--margins", "0", "1", "--workers", "1", "--out", str(out)]
+    # The validation objects may not be fitted on.
+    with pytest.raises(CurateError, match="share 1 objects"):
+        from curate.cliutil import dataclass_from_args  # noqa: F401
+        from curate.rl.expert.chooser import ChooserConfig, train_chooser
+
+        train_chooser(ChooserConfig(table=[str(tmp_path / "fit")], fit_split="all", val_table=str(tmp_path / "val"),
+                                    out=str(out), workers=1))
+    assert main([*base, "--fit-split", "train"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["kind"] == "chooser" and cfg["candidates"][0] == "passive" and len(cfg["candidates"]) == 3
+    cv = cfg["fit"]["cross_validation"]
+    assert cv["by_margin"] is None and cv["margin"] == 1.0  # one train object: nothing to hold out
+    pol = get_policy(str(out))
+    assert isinstance(pol, ChooserPolicy) and pol.label == str(out)
+    v = json.loads((out / "validation.json").read_text())
+    assert v["units"] == 1 and v["objects"] == 1 and set(v["choices"]) <= set(cfg["candidates"])
+    u = v["per_unit"][0]
+    assert v["wins"] == int(u["success"] and not u["passive"]) and v["losses"] == int(u["passive"] and not u["success"])
+    assert v["oracle"]["S"] >= max(v["passive"]["S"], 0.0)
+    # the rule: the best only when it beats passive by more than the margin
+    p = np.array([[0.5, 0.7, 0.6], [0.5, 0.55, 0.2]])
+    assert choose(p, 0.1).tolist() == [1, 0] and choose(p, 0.0).tolist() == [1, 1]
+
+
+def test_cross_validation_finds_a_learnable_choice_and_margin_one_is_passive():
+    from curate.rl.expert.chooser import ChooserConfig, Units, cross_validate
+
+    rng = np.random.default_rng(0)
+    n = 120
+    x = rng.normal(size=(n, 6)).astype(np.float32)
+    # passive holds the objects with x0 < 0, candidate 1 those with x0 > 0, candidate 2 none
+    y = np.stack([x[:, 0] < 0, x[:, 0] > 0, np.zeros(n, bool)], 1).astype(np.float32)
+    u = Units([(f"o{i // 2:03d}", i % 2) for i in range(n)], x, y, np.ones_like(y, dtype=bool))
+    cv = cross_validate(u, ChooserConfig(epochs=150, margins=[0.0, 0.2, 1.0]))
+    assert cv["passive_S"] == round(100 * float(y[:, 0].mean()), 1) and cv["oracle_S"] == 100.0 and cv["objects"] == 60
+    assert cv["by_margin"]["1.0"] == cv["passive_S"]  # margin 1 can never be beaten
+    assert cv["by_margin"]["0.0"] >= 90.0 and cv["margin"] < 1.0
