@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import inspect
 import textwrap
 import types
@@ -18,6 +19,13 @@ from typing import Any
 
 def field_docs(cls: type) -> dict[str, str]:
     """Field name -> the docstring written under it in the class body."""
+    return dict(_field_docs(cls))
+
+
+@functools.lru_cache(maxsize=None)
+def _field_docs(cls: type) -> dict[str, str]:
+    # Parsing a class's source costs about 10 ms, and the CLI parser reads some 70 classes
+    # every time it is built (each command of a test run in this process builds it anew).
     try:
         src = textwrap.dedent(inspect.getsource(cls))
     except (OSError, TypeError):

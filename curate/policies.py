@@ -8,7 +8,8 @@
 - a trained policy folder, ``config.json`` + ``policy.safetensors``: a SAC actor
   (``curate.rl.policy``), or a camera student when config.json says ``"kind": "student"``
   (``curate.rl.student``; it asks the env for ``observation="student"`` and its camera
-  through ``env_overrides``);
+  through ``env_overrides``), or a chooser over the expert's candidates when it says
+  ``"kind": "chooser"`` (``curate.rl.expert.chooser``);
 - a bare folder name (``pin4x4-sac``) that is none of those but names exactly one folder
   among ``./policies/NAME`` and the repository's ``policies/NAME``: that folder.
 
@@ -94,6 +95,9 @@ def _no_such_folder(path: Path) -> str:
 
 
 def _load_folder(path: str) -> Any:
+    from curate.rl.expert.chooser import is_chooser_folder, load_chooser
     from curate.rl.policy import load_policy
 
+    if is_chooser_folder(path):
+        return load_chooser(path)
     return load_policy(path)

@@ -152,9 +152,12 @@ def test_ray_train_rollout_actors(ray_cluster, tmp_path: Path):
     manifest = primitive_manifest(tmp_path / "objects")
     # Stage 1 alone: the pre-collection and stage 2 run on the same actor pool, and the local
     # pool's tests (tests/test_rl.py) take the whole curriculum through it.
-    cfg = TrainConfig(manifest=str(manifest), out=str(tmp_path / "run"), steps=12, workers=2, stage="1",
+    # The first 2 x workers tasks go out before any update, at version 0, and an episode has
+    # at most 11 steps: 48 steps outlast those 4 episodes, so a task sent after the first
+    # update (learning_starts=1: right after the first result) is among the counted ones.
+    cfg = TrainConfig(manifest=str(manifest), out=str(tmp_path / "run"), steps=48, workers=2, stage="1",
                       backend="ray", warm_start="none", val_split="", final_eval=False,
-                      progress=False, learning_starts=4, utd=1.0, self_buffer=500, pre_buffer=8,
+                      progress=False, learning_starts=1, utd=1.0, self_buffer=500, pre_buffer=8,
                       log_share=0.0, split="all", checkpoint_s=1e9, tensorboard=False)
     report = Trainer(cfg, SACConfig(batch_size=8, hidden=32)).run()
     p = report["progress"]

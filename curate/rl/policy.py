@@ -120,10 +120,6 @@ def load_policy(path: str | Path, deterministic: bool = True) -> Any:
     p = Path(path)
     if is_student_folder(p):
         return load_student(path)
-    from curate.rl.expert.chooser import is_chooser_folder, load_chooser
-
-    if is_chooser_folder(p):
-        return load_chooser(path)
     cfg_path, w_path = policy_files(p)
     try:
         cfg = json.loads(cfg_path.read_text())
