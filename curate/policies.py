@@ -2,7 +2,7 @@
 
 ``get_policy`` takes
 
-- a baseline name (``wsg50``, ``wsg50-f2f``, ``passive``, ``random``, ``passive-1step``,
+- a baseline name (``wsg50``, ``wsg50-f2f``, ``imprint``, ``imprint-f2f``, ``passive``, ``random``, ``passive-1step``,
   ``wsg50-1step``, ``passive-fixed:N``, ...; ``curate.evaluation.baselines``);
 - ``scripted:<strategy>`` (``curate.evaluation.scripted``);
 - a trained policy folder, ``config.json`` + ``policy.safetensors``: a SAC actor
@@ -23,7 +23,7 @@ from typing import Any
 
 from curate.errors import CurateError
 
-POLICY_HELP = ("a baseline (wsg50, wsg50-f2f, passive, random, passive-1step, ...), "
+POLICY_HELP = ("a baseline (wsg50, wsg50-f2f, imprint, imprint-f2f, passive, random, passive-1step, ...), "
                "scripted:<strategy>, or a policy folder (a bare name NAME finds policies/NAME)")
 
 REPO_POLICIES = Path(__file__).resolve().parent.parent / "policies"

@@ -1,6 +1,7 @@
 """Baseline policies of the paper: ``wsg50``, ``passive`` and ``random``, plus ``wsg50-f2f``
-(the WSG50 as Fit2Form configures it) and the first, one-step versions ``passive-1step`` and
-``wsg50-1step``.
+(the WSG50 as Fit2Form configures it), the first, one-step versions ``passive-1step`` and
+``wsg50-1step``, and ``imprint`` / ``imprint-f2f``: the WSG50 with each object's imprint
+fingers (docs/fingers.md) at the bench's 8 N and at Fit2Form's 1 N with its finger frictions.
 
 A policy maps a flat observation to an action (see docs/observation.md). Baselines need no
 training; they read the pin count from the observation's length, so they work for every grid.
@@ -119,6 +120,11 @@ F2F_OVERRIDES: dict[str, Any] = {
 """Fit2Form's WSG50: ``max_grasp_force`` 1.0 N per jaw; lateral, rolling and spinning friction 1
 on the fingers (docs/physics.md, "The WSG50 as Fit2Form runs it")."""
 
+IMPRINT_OVERRIDES: dict[str, Any] = {"fingers": "imprint"}
+"""The ``imprint`` rows: the WSG50 with each object's imprint fingers from the store in place of
+its flat pads (``curate fingers imprint``, docs/fingers.md); ``imprint-f2f`` adds
+:data:`F2F_OVERRIDES`."""
+
 
 class RandomPolicy:
     """Uniformly random pin targets at every step of the whole episode, on the ground and in
@@ -175,7 +181,8 @@ class RandomThenLift:
         return np.concatenate([self._pins, [chi, chi]]).astype(np.float32)
 
 
-BASELINES = ("wsg50", "wsg50-f2f", "passive", "random", "passive-1step", "wsg50-1step")
+BASELINES = ("wsg50", "wsg50-f2f", "passive", "random", "passive-1step", "wsg50-1step", "imprint",
+             "imprint-f2f")
 """Baseline names. ``passive-fixed:N`` / ``wsg50-fixed:N`` press N ground steps, then lift;
 ``random-gtl:N`` holds random pins N ground steps, then lifts."""
 
@@ -190,6 +197,10 @@ def get_baseline(name: str) -> Policy | None:
         return SqueezeThenLift("wsg50", "wsg50")
     if name == "wsg50-f2f":
         return SqueezeThenLift("wsg50-f2f", "wsg50", env_overrides=F2F_OVERRIDES)
+    if name == "imprint":
+        return SqueezeThenLift("imprint", "wsg50", env_overrides=IMPRINT_OVERRIDES)
+    if name == "imprint-f2f":
+        return SqueezeThenLift("imprint-f2f", "wsg50", env_overrides={**F2F_OVERRIDES, **IMPRINT_OVERRIDES})
     if name == "passive":
         return SqueezeThenLift("passive", "pin")
     if name == "random":

@@ -183,6 +183,13 @@ def evaluate(
                           f"asks for {config.observation!r}")
     # The parent builds one env to resolve the split (and, with one worker, to run it).
     env = PinPressionEnv(manifest, split=split, config=config)
+    if getattr(config, "fingers", ""):
+        # Imprint fingers are per object: name every object without them before any episode.
+        try:
+            env.require_fingers()
+        except CurateError:
+            env.close()
+            raise
     ids = sorted(env.object_ids)
     if not ids:
         env.close()

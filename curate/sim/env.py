@@ -51,6 +51,7 @@ MODES = ("gwl", "gtl", "chi1_0", "chi1_1")
 SUCCESS_RULES = ("lift", "touching")
 FORCE_MODES = ("per_pin", "total")
 OBSERVATIONS = ("state", "student")
+FINGERS = ("", "imprint")
 
 
 @dataclass
@@ -176,6 +177,15 @@ class EnvConfig:
     pin_noise_m: float = 0.0
     """Gaussian noise, std in metres, on the pin extensions of the student observation (the
     readings clipped to the travel); 0 = off. The state observation never has noise."""
+    fingers: str = ""
+    """The WSG50's fingers: ``""`` the flat WSG-FMF pads; ``"imprint"`` each object's imprint
+    pair from the manifest's store, built by ``curate fingers imprint`` at ``imprint_yaw_deg``
+    and ``imprint_clearance_mm`` (docs/fingers.md). Needs ``gripper="wsg50"``."""
+    imprint_yaw_deg: float = 0.0
+    """With ``fingers="imprint"``: the design yaw of the pairs to load, degrees (the object's
+    own yaw at reset is still ``yaw_range_deg``'s draw)."""
+    imprint_clearance_mm: float = 1.0
+    """With ``fingers="imprint"``: the design clearance of the pairs to load, mm."""
 
     def validate(self) -> None:
         if self.grid not in (3, 4, 5):
@@ -200,6 +210,10 @@ class EnvConfig:
             raise CurateError(f"ground_clearance_m must be >= 0, not {self.ground_clearance_m}")
         if self.pin_noise_m < 0:
             raise CurateError(f"pin_noise_m must be >= 0, not {self.pin_noise_m}")
+        if self.fingers not in FINGERS:
+            raise CurateError(f"fingers must be one of {FINGERS}, not {self.fingers!r}")
+        if self.fingers and self.gripper != "wsg50":
+            raise CurateError(f"fingers={self.fingers!r} replaces the WSG50's pads: it needs gripper='wsg50'")
         self.camera_settings().validate()
 
     def camera_settings(self) -> CameraSettings:
@@ -395,6 +409,8 @@ class PinPressionEnv(gymnasium.Env):
         )
         self._engine: Engine | None = None
         self._loaded = False
+        self._pairs: dict[str, Any] = {}
+        self._finger_store: Any = None
         self.current_object: dict[str, Any] = {}
 
     # -- object data -------------------------------------------------------------------------
@@ -409,6 +425,50 @@ class PinPressionEnv(gymnasium.Env):
             feat = object_feature(self._encoder, pc, self._feature_cache)
             self._object_cache[oid] = (pts, nrm, feat)
         return self._object_cache[oid]
+
+    # -- fingers -----------------------------------------------------------------------------
+    def finger_design(self) -> Any:
+        """The imprint design this env loads (``curate.sim.fingers.FingerConfig``), or None for
+        the flat jaws."""
+        if not self.config.fingers:
+            return None
+        from curate.sim.fingers import FingerConfig
+
+        return FingerConfig(yaw_deg=self.config.imprint_yaw_deg, clearance_mm=self.config.imprint_clearance_mm)
+
+    def finger_pair(self, entry: dict[str, Any]) -> Any:
+        """The object's stored imprint pair (``curate.sim.fingers.PairResult``), read once per
+        object; CurateError naming the object when it was not built or was rejected."""
+        from curate.sim.fingers.imprint import require_pair, store_for
+
+        oid = entry["id"]
+        if oid not in self._pairs:
+            if self._finger_store is None:
+                self._finger_store = store_for(self.manifest_path, self.manifest)
+            self._pairs[oid] = require_pair(entry, self.manifest_path, self.finger_design(), self._finger_store)
+        return self._pairs[oid]
+
+    def require_fingers(self) -> None:
+        """With ``fingers="imprint"``: check that every object of the split has its pair, and
+        raise one CurateError naming those that do not (before any episode runs)."""
+        if not self.config.fingers:
+            return
+        errors = []
+        for entry in self._objects:
+            try:
+                self.finger_pair(entry)
+            except CurateError as e:
+                errors.append(str(e))
+        if errors:
+            more = f" (and {len(errors) - 3} more objects)" if len(errors) > 3 else ""
+            raise CurateError("; ".join(errors[:3]) + more)
+
+    def _episode_spec(self, entry: dict[str, Any]) -> GripperSpec:
+        """The gripper of an episode on ``entry``: the env's, with the object's imprint fingers
+        in place of the flat pads when ``fingers="imprint"``."""
+        if not self.config.fingers:
+            return self.gripper_spec
+        return dataclasses.replace(self.gripper_spec, finger_meshes=self.finger_pair(entry).finger_meshes())
 
     # -- gymnasium API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -438,11 +498,12 @@ class PinPressionEnv(gymnasium.Env):
         pts, nrm, feat = self._object_data(entry)
         self._feature = feat
         pos, quat = sc.object_start_pose(entry, pts, yaw, self.physics.grasp_xy)
+        spec = self._episode_spec(entry)
         if self._engine is None:
             self._engine = make_engine(self.config.engine, **(
                 self.config.mujoco_settings() if self.config.engine == "mujoco" else {}))
         self._loaded = False
-        self._engine.load(entry, self.manifest_path, self.gripper_spec, self.physics, pos, quat,
+        self._engine.load(entry, self.manifest_path, spec, self.physics, pos, quat,
                           self.config.drive_force())
         self._loaded = True
         self._t = 0.0

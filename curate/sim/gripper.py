@@ -75,10 +75,18 @@ class GripperSpec:
     """Upper limit of the lift joint."""
     lift_force_n: float = 500.0
     """Force of the lift drive (stiff: the arm is not what is being studied)."""
+    finger_meshes: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """Imprint fingers in place of the WSG50's flat pads (``curate.sim.fingers``, docs/fingers.md):
+    empty for the flat jaws, else one ``(visual, (hull, ...))`` per jaw, ``jaw_0`` (at +y)
+    first, OBJ files in that jaw's link frame. The jaws' joints, limits and inertia stay the
+    flat jaws'."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("pin", "wsg50"):
             raise CurateError(f"gripper kind must be 'pin' or 'wsg50', not {self.kind!r}")
+        if self.finger_meshes and (self.kind != "wsg50" or len(self.finger_meshes) != 2
+                                   or any(not hulls for _, hulls in self.finger_meshes)):
+            raise CurateError("finger_meshes needs the wsg50 kind and two (visual, hulls) jaws with a hull each")
         if self.grid not in GRIDS:
             raise CurateError(f"pin grid must be one of {GRIDS}, not {self.grid}")
         if self.pin_force_n <= 0 or self.travel_m <= 0:
@@ -101,7 +109,9 @@ class GripperSpec:
 
     def name(self) -> str:
         """A short stable name used in the cache file name."""
-        return f"pin{self.grid}x{self.grid}" if self.kind == "pin" else "wsg50"
+        if self.kind == "pin":
+            return f"pin{self.grid}x{self.grid}"
+        return "wsg50-imprint" if self.finger_meshes else "wsg50"
 
 
 def pin_layout(spec: GripperSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -164,6 +174,23 @@ def _box(size: tuple[float, float, float], xyz: tuple[float, float, float], rgba
         f"    <visual>{org}{geom}<material name=\"m{rgba.replace(' ', '_')}\"><color rgba=\"{rgba}\"/></material></visual>\n"
         f"    <collision>{org}{geom}</collision>\n"
     )
+
+
+def _mesh_geoms(visual: str, hulls: tuple[str, ...], rgba: str) -> str:
+    """An imprint finger's visual mesh and one collision element per convex hull (PyBullet
+    makes each collision OBJ one convex shape, as it does for the objects' hulls)."""
+    org = '<origin xyz="0 0 0" rpy="0 0 0"/>'
+    out = (f'    <visual>{org}<geometry><mesh filename={_xml_attr(visual)} scale="1 1 1"/></geometry>'
+           f"<material name=\"m{rgba.replace(' ', '_')}\"><color rgba=\"{rgba}\"/></material></visual>\n")
+    for h in hulls:
+        out += f'    <collision>{org}<geometry><mesh filename={_xml_attr(h)} scale="1 1 1"/></geometry></collision>\n'
+    return out
+
+
+def _xml_attr(text: str) -> str:
+    from xml.sax.saxutils import quoteattr
+
+    return quoteattr(str(text))
 
 
 def _palm_link(spec: GripperSpec, half_gap: float, outer: float, with_plates: bool) -> str:
@@ -235,7 +262,9 @@ def wsg50_urdf(spec: GripperSpec) -> str:
     """URDF text of the WSG50 parallel jaw with flat fingers (``spec.kind == "wsg50"``).
 
     Each jaw is one prismatic link whose inner face starts ``travel_m`` from the centre plane
-    (the WSG50's 110 mm stroke is 2 x 55 mm, the same open gap as the pin gripper).
+    (the WSG50's 110 mm stroke is 2 x 55 mm, the same open gap as the pin gripper). With
+    ``spec.finger_meshes`` the jaws carry those imprint fingers instead of the flat boxes
+    (same link frames, joints and inertia).
     """
     if spec.kind != "wsg50":
         raise CurateError("wsg50_urdf needs a spec with kind='wsg50'")
@@ -253,7 +282,8 @@ def wsg50_urdf(spec: GripperSpec) -> str:
         out.append(
             f'  <link name="jaw_{j}">\n'
             + _inertial(m, ixx, iyy, izz, (0, s * t / 2, zc))
-            + _box((w, t, h), (0, s * t / 2, zc), "0.2 0.4 0.8 1")
+            + (_mesh_geoms(*spec.finger_meshes[j], "0.2 0.4 0.8 1") if spec.finger_meshes
+               else _box((w, t, h), (0, s * t / 2, zc), "0.2 0.4 0.8 1"))
             + "  </link>\n"
             f'  <joint name="jaw_{j}" type="prismatic">\n'
             f'    <parent link="palm"/><child link="jaw_{j}"/>\n'
@@ -263,6 +293,17 @@ def wsg50_urdf(spec: GripperSpec) -> str:
         )
     out.append("</robot>\n")
     return "".join(out)
+
+
+def jaw_box(spec: GripperSpec, jaw: int) -> tuple[np.ndarray, np.ndarray]:
+    """The flat WSG50 jaw ``jaw`` (0 at +y, 1 at -y) as :func:`wsg50_urdf` builds it: its box's
+    centre and size (x width, y thickness, z height), metres, in the jaw's link frame. The link
+    frame's origin is on the inner face, ``travel_m - extension`` from the palm's centre plane,
+    with the palm's axes."""
+    s = 1.0 if jaw == 0 else -1.0
+    w, h, t = spec.jaw_width_m, spec.jaw_height_m, spec.jaw_thickness_m
+    zc = -spec.finger_area_m / 2 + h / 2
+    return np.array([0.0, s * t / 2, zc]), np.array([w, t, h])
 
 
 def gripper_urdf(spec: GripperSpec) -> str:
