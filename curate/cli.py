@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scan": ("curate.sources.cli", "show what a source would ingest, without building"),
     "gallery": ("curate.sets.gallery", "write a static HTML gallery of a manifest"),
     "diff": ("curate.sets.diff", "compare two manifests; exit 1 when they differ"),
+    "fingers": ("curate.sim.fingers.cli", "task-specific fingers: imprint MANIFEST --split S builds each object's imprint pair for the WSG50 (docs/fingers.md)"),
     "eval": ("curate.evaluation.cli", "run a policy over a manifest split and print the paper's table"),
     "export": ("curate.export.cli", "export for other tools: mjcf MANIFEST --out DIR (MuJoCo), onnx STUDENT --out FILE (the camera student)"),
     "compare": ("curate.evaluation.compare", "pair two eval tables episode by episode: wins, McNemar p, S difference"),

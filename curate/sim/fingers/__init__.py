@@ -19,8 +19,8 @@ from curate.sim.fingers.imprint import (
     FingerConfig,
     FingerStore,
     PairResult,
-    finger_key,
     find_pair,
+    finger_key,
     imprint_pair,
     require_pair,
 )
