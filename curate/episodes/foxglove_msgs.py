@@ -37,6 +37,8 @@ PIN_GRID_M = 2.0**-16
 PIN_TIP_RADIUS_M = 0.007
 OBJECT_COLOR = (0.85, 0.55, 0.2, 1.0)
 PIN_COLOR = (0.6, 0.65, 0.75, 1.0)
+FINGER_COLOR = (0.2, 0.4, 0.8, 0.6)
+"""Imprint fingers in the scene: the WSG50 jaws' blue, see-through, so the object shows inside."""
 
 CAMERA_DEPTH = "/camera/depth"
 CAMERA_RGB = "/camera/rgb"
@@ -105,7 +107,8 @@ def frame_transforms(ns: int, frames: dict[str, tuple[list[float], list[float]]]
     return fm.FrameTransforms(transforms=out)
 
 
-def mesh_update(ns: int, verts: np.ndarray, faces: np.ndarray, frame_id: str, metadata: dict[str, str]) -> Any:
+def mesh_update(ns: int, verts: np.ndarray, faces: np.ndarray, frame_id: str, metadata: dict[str, str],
+                entity_id: str = "object", color: tuple[float, float, float, float] | None = None) -> Any:
     """A ``foxglove.messages.SceneUpdate`` with the object as one indexed triangle list, locked to
     ``frame_id`` (the mesh is in the object's own frame, metres, z up: no glTF axis turn).
 
@@ -114,17 +117,20 @@ def mesh_update(ns: int, verts: np.ndarray, faces: np.ndarray, frame_id: str, me
         verts: (n, 3) vertices.
         faces: (m, 3) vertex indices.
         metadata: key -> value pairs shown with the entity.
+        entity_id: the scene entity (``object``; an imprint finger is ``finger_<j>``).
+        color: RGBA, 0-1 (default the object's).
     """
     import foxglove.messages as fm
 
+    rgba = color or OBJECT_COLOR
     tri = fm.TriangleListPrimitive(
         pose=_identity_pose(fm),
         points=[fm.Point3(x=x, y=y, z=z) for x, y, z in np.asarray(verts, dtype=np.float64).tolist()],
-        color=fm.Color(r=OBJECT_COLOR[0], g=OBJECT_COLOR[1], b=OBJECT_COLOR[2], a=OBJECT_COLOR[3]),
+        color=fm.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
         indices=np.asarray(faces, dtype=np.int64).reshape(-1).tolist(),
     )
     entity = fm.SceneEntity(
-        timestamp=_stamp(ns), frame_id=frame_id, id="object", frame_locked=True,
+        timestamp=_stamp(ns), frame_id=frame_id, id=entity_id, frame_locked=True,
         lifetime=fm.Duration(0, 0),
         metadata=[fm.KeyValuePair(key=k, value=v) for k, v in metadata.items()],
         triangles=[tri],

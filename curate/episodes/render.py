@@ -293,6 +293,15 @@ class SceneRenderer:
         cfg = ep.env_config
         try:
             spec = GripperSpec(kind=str(cfg.get("gripper", "pin")), grid=int(cfg.get("grid", 4)))
+            if cfg.get("fingers") == "imprint":
+                # The episode's imprint fingers, from the store, in place of the flat pads.
+                from dataclasses import replace
+
+                from curate.sim.fingers import FingerConfig, require_pair
+
+                design = FingerConfig(yaw_deg=float(cfg.get("imprint_yaw_deg", 0.0)),
+                                      clearance_mm=float(cfg.get("imprint_clearance_mm", 1.0)))
+                spec = replace(spec, finger_meshes=require_pair(entry, ep.manifest_path, design).finger_meshes())
         except CurateError as e:
             raise LogError(f"{ep.path}: env_config names no buildable gripper ({e})") from None
         f0 = ep.frames[0]

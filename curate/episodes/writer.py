@@ -153,6 +153,7 @@ class EpisodeWriter:
         self._display_faces = int(display_faces)
         self._return = 0.0
         self._motion: tuple[Any, ...] | None = None
+        self._jaw_travel: float | None = None
         self._closed = False
         self.step_ends: list[tuple[int, int]] = []
         meta = {str(k): v if isinstance(v, str) else orjson.dumps(v, option=_OPTS).decode() for k, v in metadata.items()}
@@ -204,10 +205,13 @@ class EpisodeWriter:
         self.step_ends.append((int(step), self.path.stat().st_size))
 
     # -- episode content ---------------------------------------------------------------
-    def mesh(self, visual: str | Path, frame_id: str = "object") -> None:
+    def mesh(self, visual: str | Path, frame_id: str = "object", entity_id: str = "object",
+             color: tuple[float, float, float, float] | None = None) -> None:
         """Publish the object's display mesh once on ``/scene``, in a chunk of its own: a
         triangle list locked to the object's frame, at most ``display_faces`` triangles. The
-        entity's metadata names the source file, its sha256 and both face counts."""
+        entity's metadata names the source file, its sha256 and both face counts. An imprint
+        finger is published the same way as entity ``finger_<j>`` locked to frame ``jaw_<j>``
+        (:meth:`jaw_frames`)."""
         if not self._scene:
             return
         visual = Path(visual)
@@ -220,8 +224,15 @@ class EpisodeWriter:
             "face_budget": str(self._display_faces),
         }
         self.flush()
-        self.write_foxglove("/scene", 0.0, fx.mesh_update(0, verts, faces, frame_id, meta))
+        self.write_foxglove("/scene", 0.0, fx.mesh_update(0, verts, faces, frame_id, meta, entity_id, color))
         self.flush()
+
+    def jaw_frames(self, travel_m: float) -> None:
+        """From here on every ``/tf`` also carries the WSG50's jaw frames ``jaw_0`` (at +y) and
+        ``jaw_1`` under ``gripper``, from the jaws' extensions (the first and the middle slot of
+        ``pin_extensions``): the frames the imprint fingers' meshes are locked to. Logs that do
+        not call it are as before."""
+        self._jaw_travel = float(travel_m)
 
     def _observation(self, t: float, stamp: dict[str, Any], obs_parts: Mapping[str, Any]) -> None:
         vectors: dict[str, Any] = {}
@@ -311,7 +322,7 @@ class EpisodeWriter:
         self.write("/info", t, _info(stamp, info, snapshot, terminated, truncated, self._constant))
         # The step's poses, once: right after /info, at its log time. The reader gives them
         # as /object/pose and /gripper/pose messages too (logs before wrote those as JSON).
-        self._tf(t, op, oq, gp, gq, camera.mount if camera is not None else None)
+        self._tf(t, op, oq, gp, gq, camera.mount if camera is not None else None, extensions)
         if self._scene and pin_tips is not None:
             self._pins(t, np.asarray(pin_tips, dtype=np.float64).reshape(-1, 3), gp, gq)
         if camera is not None:
@@ -350,16 +361,22 @@ class EpisodeWriter:
         if same_as is not None and same_as == (t, op, oq, gp, gq, ext.tobytes()):
             return
         self.write("/motion", t, {"step": step, "t": t, "pin_extensions_m": ext})
-        self._tf(t, op, oq, gp, gq)
+        self._tf(t, op, oq, gp, gq, extensions=ext)
 
     def _tf(self, t: float, op: list[float], oq: list[float], gp: list[float], gq: list[float],
-            mount: tuple[Any, Any] | None = None) -> None:
+            mount: tuple[Any, Any] | None = None, extensions: Any = None) -> None:
         frames = {"object": (op, oq), "gripper": (gp, gq)}
+        parents = {fx.CAMERA_FRAME: "gripper"}
         if mount is not None:
             # Under the gripper, not the world: the camera rides with the palm through the lift
             # with no transform of its own at the /motion ticks.
             frames[fx.CAMERA_FRAME] = (_floats(mount[0]), _floats(mount[1]))
-        self.write_foxglove("/tf", t, fx.frame_transforms(_ns(t), frames, {fx.CAMERA_FRAME: "gripper"}))
+        if self._jaw_travel is not None and extensions is not None and len(extensions) >= 2:
+            ext = np.asarray(extensions, dtype=np.float64)
+            for j, (s, e) in enumerate(((1.0, ext[0]), (-1.0, ext[len(ext) // 2]))):
+                frames[f"jaw_{j}"] = ([0.0, s * (self._jaw_travel - float(e)), 0.0], [0.0, 0.0, 0.0, 1.0])
+                parents[f"jaw_{j}"] = "gripper"
+        self.write_foxglove("/tf", t, fx.frame_transforms(_ns(t), frames, parents))
 
     def _camera(self, t: float, c: CameraFrame) -> None:
         # Every step, not once: a client that joins `curate logs serve` mid-episode, or a

@@ -86,6 +86,7 @@ def run_episode(
             visual = _visual_path(env)
             if visual is not None:
                 writer.mesh(visual)
+            _finger_meshes(env, writer)
             snap = env.snapshot()
             state = logged_state(obs, info)
             writer.record(0, snap["t"], log_parts(env, state), info, snap, pin_tips=pin_tip_centres(env, state),
@@ -116,6 +117,19 @@ def run_episode(
         if writer is not None:
             writer.close()
     return result
+
+
+def _finger_meshes(env: Any, writer: Any) -> None:
+    """An imprint episode's fingers in the log's scene: each jaw's finger mesh locked to its
+    ``jaw_<j>`` frame, which every ``/tf`` then carries (nothing for the flat jaws)."""
+    from curate.episodes.foxglove_msgs import FINGER_COLOR
+
+    spec = getattr(env, "episode_spec", None)
+    if spec is None or not getattr(spec, "finger_meshes", ()):
+        return
+    writer.jaw_frames(spec.travel_m)
+    for j, (visual, _hulls) in enumerate(spec.finger_meshes):
+        writer.mesh(visual, frame_id=f"jaw_{j}", entity_id=f"finger_{j}", color=FINGER_COLOR)
 
 
 def _visual_path(env: Any) -> Path | None:

@@ -410,6 +410,9 @@ class PinPressionEnv(gymnasium.Env):
         self._engine: Engine | None = None
         self._loaded = False
         self._pairs: dict[str, Any] = {}
+        self.episode_spec: GripperSpec = self.gripper_spec
+        """The gripper of the episode in progress: ``gripper_spec``, with the object's imprint
+        fingers when ``fingers="imprint"``."""
         self._finger_store: Any = None
         self.current_object: dict[str, Any] = {}
 
@@ -499,6 +502,7 @@ class PinPressionEnv(gymnasium.Env):
         self._feature = feat
         pos, quat = sc.object_start_pose(entry, pts, yaw, self.physics.grasp_xy)
         spec = self._episode_spec(entry)
+        self.episode_spec = spec
         if self._engine is None:
             self._engine = make_engine(self.config.engine, **(
                 self.config.mujoco_settings() if self.config.engine == "mujoco" else {}))
