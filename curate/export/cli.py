@@ -41,6 +41,8 @@ def run_export(args: argparse.Namespace) -> int:
     res = export_manifest(args.manifest, args.out, ContactSettings(condim=args.condim), split=args.split)
     print(f"wrote {len(res.objects)} objects, objects.xml and {len(res.grippers)} grippers to {res.out_dir}")
     print(f"wrote {res.out_dir / res.scene}: a floor, lights, the pin gripper and every object at rest")
+    if res.fingers:
+        print(f"wrote {len(res.fingers)} imprint finger scenes (<object>-fingers.xml: the WSG50 with the object's pair)")
     return 0
 
 

@@ -7,7 +7,7 @@ call (``curate.sim.mjcf``), so what users load is what the bench simulates; its 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,9 @@ class ExportResult:
     """Per object: ``id``, ``name`` (body), ``file`` (its MJCF, relative to ``out_dir``)."""
     grippers: list[str]
     """Gripper MJCF files, relative to ``out_dir``."""
+    fingers: list[str] = field(default_factory=list)
+    """Imprint finger scenes (``<name>-fingers.xml``, relative to ``out_dir``), one per object
+    whose pair (yaw 0, clearance 1 mm) is in the store."""
     scene: str = SCENE_FILE
     """The scene that stands up (floor, lights, the pin gripper, every object at rest),
     relative to ``out_dir``."""
@@ -169,12 +172,61 @@ def export_manifest(manifest: str | Path, out_dir: str | Path, contact: ContactS
     written = _write_objects_xml(doc.get("name", "objects"), objects, contact, out)
     (out / SCENE_FILE).write_text(_scene_xml(doc.get("name", "objects"), objects, contact))
     grippers = _write_grippers(out)
+    fingers = []
+    for o, row in zip(objects, written):
+        f = _export_fingers(o, manifest, doc, out, contact)
+        if f is not None:
+            row["fingers"] = f
+            fingers.append(f)
     index = {"manifest": str(manifest), "manifest_name": doc.get("name"), "split": split,
              "contact": {"sliding": contact.sliding, "torsional": contact.torsional,
                          "rolling": contact.rolling, "condim": contact.condim},
              "objects": written, "grippers": grippers, "scene": SCENE_FILE}
     (out / "index.json").write_text(json.dumps(index, indent=1, sort_keys=True))
-    return ExportResult(out_dir=out, objects=written, grippers=grippers)
+    return ExportResult(out_dir=out, objects=written, grippers=grippers, fingers=fingers)
+
+
+def _export_fingers(o: _Object, manifest: Path, doc: dict[str, Any], out: Path, contact: ContactSettings) -> str | None:
+    """``<name>-fingers.xml`` when the object's imprint pair (the default design) is in the
+    store: a floor, the object where the bench puts it at the design yaw, and the WSG50 with
+    the pair's fingers at its start pose and 8 N per jaw (the fingers' meshes copied to
+    ``meshes/<name>/fingers/``). None when the object has no pair."""
+    import dataclasses
+    import shutil
+
+    from curate.sim.env import EnvConfig
+    from curate.sim.fingers.imprint import FingerConfig, design_object_pose, find_pair, store_for
+    from curate.sim.mjcf import gripper_assets_xml
+
+    design = FingerConfig()
+    pair = find_pair(o.entry, manifest, design, store_for(manifest, doc))
+    if pair is None or pair.status != "ok":
+        return None
+    d = out / "meshes" / o.name / "fingers"
+    d.mkdir(parents=True, exist_ok=True)
+    jaws = []
+    for visual, hulls in pair.finger_meshes():
+        rel = []
+        for h in (visual, *hulls):
+            shutil.copyfile(h, d / Path(h).name)
+            rel.append(f"meshes/{o.name}/fingers/{Path(h).name}")
+        jaws.append((rel[0], tuple(rel[1:])))
+    cfg = EnvConfig(gripper="wsg50")
+    spec = dataclasses.replace(cfg.gripper_spec(), finger_meshes=tuple(jaws))
+    pos, quat = design_object_pose(o.entry, manifest, design)
+    body = object_body_xml(o.name, o.entry, len(o.hulls), pos, quat, contact, visual=o.visual)
+    name = f"{o.name}-fingers"
+    text = (f"<!-- The imprint fingers of {o.entry['id']} ({design.label()}): the WSG50 with the pair in\n"
+            "     place of its flat pads, open, over the object where the bench puts it. Close the jaws\n"
+            "     (actuators jaw_0, jaw_1 to 0.055) and the fingers meet the object. -->\n"
+            f'<mujoco model="{name}">\n  <compiler angle="radian" autolimits="true"/>\n'
+            f"  <asset>\n{o.assets}{gripper_assets_xml(spec)}  </asset>\n  <worldbody>\n"
+            '    <geom name="floor" type="plane" size="0.5 0.5 0.05"/>\n'
+            + body + gripper_body_xml(spec, (0.0, 0.0, spec.center_height_m))
+            + "  </worldbody>\n  <actuator>\n" + gripper_actuators_xml(spec, cfg.drive_force())
+            + "  </actuator>\n</mujoco>\n")
+    (out / f"{name}.xml").write_text(text)
+    return f"{name}.xml"
 
 
 def _write_objects_xml(model: str, objects: list[_Object], contact: ContactSettings, out: Path) -> list[dict[str, Any]]:

@@ -206,12 +206,38 @@ def _jaws_xml(spec: GripperSpec, indent: str) -> str:
     out = []
     for j, s in enumerate((1.0, -1.0)):
         inert_j = _inertial(0.05, *_box_inertia(0.05, w, t, h), pos=(0, s * t / 2, zc))
+        if spec.finger_meshes:
+            geoms = _finger_geoms_xml(spec, j, indent + "  ")
+        else:
+            geoms = f"{indent}  " + _box_geom(f"jaw_{j}_face", (w / 2, t / 2, h / 2), (0, s * t / 2, zc), "0.2 0.4 0.8 1") + "\n"
         out.append(
             f'{indent}<body name="jaw_{j}" pos="{_v(0, s * d, 0)}" gravcomp="1">\n'
             f'{indent}  <joint name="jaw_{j}" type="slide" axis="{_v(0, -s, 0)}" range="0 {_f(d)}"/>\n'
             f"{indent}  {inert_j}\n"
-            f"{indent}  " + _box_geom(f"jaw_{j}_face", (w / 2, t / 2, h / 2), (0, s * t / 2, zc), "0.2 0.4 0.8 1") + "\n"
+            + geoms +
             f"{indent}</body>\n")
+    return "".join(out)
+
+
+def _finger_geoms_xml(spec: GripperSpec, jaw: int, indent: str) -> str:
+    """An imprint finger on jaw ``jaw``: one collision mesh geom per hull, the visual mesh in
+    the visual group (the assets of :func:`gripper_assets_xml`)."""
+    _visual, hulls = spec.finger_meshes[jaw]
+    out = [f'{indent}<geom name="jaw_{jaw}_hull_{i}" type="mesh" mesh="jaw_{jaw}_hull_{i}" '
+           f'{GRIPPER_CONTACT} rgba="0.2 0.4 0.8 0.5" mass="0"/>\n' for i in range(len(hulls))]
+    out.append(f'{indent}<geom name="jaw_{jaw}_visual" type="mesh" mesh="jaw_{jaw}_visual" '
+               f'group="{VISUAL_GROUP}" contype="0" conaffinity="0" mass="0" rgba="0.2 0.4 0.8 1"/>\n')
+    return "".join(out)
+
+
+def gripper_assets_xml(spec: GripperSpec, indent: str = "    ") -> str:
+    """``<mesh>`` assets the gripper's bodies need: the imprint fingers' (``jaw_<j>_hull_<i>``,
+    ``jaw_<j>_visual``) with the files of ``spec.finger_meshes``; nothing for the flat jaws
+    and the pin grippers."""
+    out = []
+    for j, (visual, hulls) in enumerate(spec.finger_meshes):
+        out += [f'{indent}<mesh name="jaw_{j}_hull_{i}" file="{h}"/>\n' for i, h in enumerate(hulls)]
+        out.append(f'{indent}<mesh name="jaw_{j}_visual" file="{visual}"/>\n')
     return "".join(out)
 
 
@@ -237,8 +263,10 @@ def gripper_actuators_xml(spec: GripperSpec, drive_force_n: float, stiffness_m: 
 def gripper_mjcf(spec: GripperSpec) -> str:
     """A standalone MJCF of the gripper, mounted top-down over the origin at its start height
     (the finger area's bottom edge ``ground_clearance_m`` above z = 0)."""
+    assets = gripper_assets_xml(spec)
     return (f'<mujoco model="{spec.name()}">\n  <compiler angle="radian" autolimits="true"/>\n'
-            "  <worldbody>\n" + gripper_body_xml(spec, (0.0, 0.0, spec.center_height_m))
+            + (f"  <asset>\n{assets}  </asset>\n" if assets else "")
+            + "  <worldbody>\n" + gripper_body_xml(spec, (0.0, 0.0, spec.center_height_m))
             + "  </worldbody>\n  <actuator>\n" + gripper_actuators_xml(spec, spec.pin_force_n)
             + "  </actuator>\n</mujoco>\n")
 

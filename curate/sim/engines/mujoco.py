@@ -117,7 +117,8 @@ def scene_xml(entry: dict[str, Any], hull_files: list[str], spec: Any, physics: 
         '<mujoco model="curate-bench">\n'
         '  <compiler angle="radian" autolimits="true"/>\n'
         + cfg.option_xml(1.0 / physics.physics_hz)
-        + "  <asset>\n" + mjcf.object_assets_xml("object", hull_files, None) + "  </asset>\n"
+        + "  <asset>\n" + mjcf.object_assets_xml("object", hull_files, None) + mjcf.gripper_assets_xml(spec)
+        + "  </asset>\n"
         "  <worldbody>\n"
         '    <geom name="floor" type="plane" size="0 0 1" contype="0" conaffinity="0"/>\n'
         + body + mjcf.gripper_body_xml(spec, base)

@@ -179,6 +179,20 @@ class PairResult:
 
 
 # --------------------------------------------------------------------------- geometry
+def design_object_pose(entry: dict[str, Any], manifest_path: Path, cfg: FingerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Where the bench's reset puts the object at the design yaw: the URDF link frame's world
+    position (3,) and quaternion (4,) xyzw (:func:`curate.sim.scene.object_start_pose` on the
+    object's point cloud, over the bench's grasp centre)."""
+    from curate.manifest import resolve_path
+    from curate.sim.encoder import load_pointcloud
+    from curate.sim.scene import PhysicsConfig, object_start_pose
+
+    if not entry.get("pointcloud"):
+        raise CurateError(f"object {entry.get('id')}: the manifest entry has no point cloud")
+    pts, _ = load_pointcloud(resolve_path(manifest_path, entry["pointcloud"]))
+    return object_start_pose(entry, pts, cfg.yaw_deg, PhysicsConfig().grasp_xy)
+
+
 def object_hulls_at_design(entry: dict[str, Any], manifest_path: Path, cfg: FingerConfig,
                            spec: GripperSpec | None = None) -> list[np.ndarray]:
     """The object's collision hulls' vertices, (n_i, 3) each, in the palm frame at the gripper's
@@ -188,16 +202,14 @@ def object_hulls_at_design(entry: dict[str, Any], manifest_path: Path, cfg: Fing
 
     from curate.bullet import import_pybullet
     from curate.manifest import resolve_path
-    from curate.sim.encoder import load_pointcloud
-    from curate.sim.scene import PhysicsConfig, object_start_pose
+    from curate.sim.scene import PhysicsConfig
 
     spec = spec or bench_spec()
     where = f"object {entry.get('id')}"
-    if not entry.get("pointcloud") or not entry.get("collision"):
-        raise CurateError(f"{where}: the manifest entry needs a point cloud and collision hulls")
-    pts, _ = load_pointcloud(resolve_path(manifest_path, entry["pointcloud"]))
+    if not entry.get("collision"):
+        raise CurateError(f"{where}: the manifest entry lists no collision hulls")
+    pos, quat = design_object_pose(entry, manifest_path, cfg)
     grasp = PhysicsConfig().grasp_xy
-    pos, quat = object_start_pose(entry, pts, cfg.yaw_deg, grasp)
     p = import_pybullet()
     rot = np.asarray(p.getMatrixFromQuaternion(quat.tolist()), dtype=np.float64).reshape(3, 3)
     palm = np.array([grasp[0], grasp[1], spec.center_height_m])
