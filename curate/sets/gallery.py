@@ -5,6 +5,12 @@ GPU), from each object's visual mesh at its resting pose, coloured by challenge 
 named by the object's store key, so re-running over a rebuilt manifest renders only what
 changed. The page groups objects by split, then tag, shows source, licence and key
 descriptors under each picture, and lists the rejected objects with their reasons.
+
+Where ``curate fingers imprint`` has built an object's imprint finger pair (docs/fingers.md), its
+card shows the pair beside the object: the two fingers at their design pose, pulled apart along
+the closing axis so the cavities show. The pairs are found in the manifest's store by reading
+its ``fingers/*/*/result.json`` files (plain data: this layer does not import the bench), the
+pair designed at yaw 0 and 1 mm clearance first.
 """
 
 from __future__ import annotations
@@ -52,6 +58,41 @@ class Renderer:
     def close(self) -> None:
         self.p.disconnect(self.cid)
 
+    def render_scene(self, parts: list[tuple[Path, list[float], list[float], tuple[float, ...]]],
+                     out_png: Path, target: list[float], distance: float = 0.2) -> None:
+        """Render meshes placed in the world (``(mesh, position, quaternion xyzw, colour)``
+        each) into ``out_png``, looking at ``target``."""
+        import numpy as np
+        from PIL import Image
+
+        p = self.p
+        bodies = []
+        try:
+            for mesh, pos, quat, colour in parts:
+                if not Path(mesh).is_file():
+                    raise FileNotFoundError(f"{mesh} does not exist")
+                vis = p.createVisualShape(p.GEOM_MESH, fileName=str(mesh), rgbaColor=list(colour),
+                                          physicsClientId=self.cid)
+                if vis < 0:
+                    raise RuntimeError(f"pybullet could not load {mesh}")
+                bodies.append(p.createMultiBody(baseMass=0, baseVisualShapeIndex=vis, basePosition=list(pos),
+                                                baseOrientation=list(quat), physicsClientId=self.cid))
+            view = p.computeViewMatrixFromYawPitchRoll(target, distance, 55.0, -25.0, 0.0, 2,
+                                                       physicsClientId=self.cid)
+            proj = p.computeProjectionMatrixFOV(40.0, 1.0, 0.01, 1.0, physicsClientId=self.cid)
+            _, _, rgba, _, _ = p.getCameraImage(
+                self.size, self.size, view, proj, renderer=p.ER_TINY_RENDERER,
+                lightDirection=[0.4, -0.6, 1.0], shadow=1, physicsClientId=self.cid,
+            )
+        finally:
+            for b in bodies:
+                p.removeBody(b, physicsClientId=self.cid)
+        img = np.asarray(rgba, dtype=np.uint8).reshape(self.size, self.size, 4)[:, :, :3]
+        out_png.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out_png.with_name(out_png.name + ".tmp")
+        Image.fromarray(img).save(tmp, format="PNG")
+        tmp.replace(out_png)
+
     def render(self, mesh_path: Path, out_png: Path, colour: tuple[float, ...], height_m: float) -> None:
         """Render ``mesh_path`` (object frame, z up, resting on z = 0) into ``out_png``."""
         import numpy as np
@@ -92,7 +133,59 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def _card(e: dict[str, Any], thumb: str | None, error: str | None) -> str:
+FINGER_COLOUR = (0.2, 0.4, 0.8, 1.0)
+FINGER_SPREAD_M = 0.02
+"""How far each finger is drawn pulled back from its design pose along the closing axis."""
+
+
+def finger_pairs(manifest_path: Path, m: dict[str, Any]) -> dict[str, tuple[Path, dict[str, Any]]]:
+    """object id -> (pair folder, its ``result.json``) for the objects of ``m`` whose imprint
+    pair is in the manifest's store (``curate fingers imprint``); the design at yaw 0 and
+    1 mm clearance first, else the smallest yaw. Pairs whose files are gone are left out."""
+    import json
+
+    root = m.get("store")
+    if not root:
+        return {}
+    root = Path(root) if Path(root).is_absolute() else Path(manifest_path).resolve().parent / root
+    by_key = {e.get("key"): e["id"] for e in m.get("objects", []) if e.get("key")}
+    found: dict[str, list[tuple[tuple[float, float], Path, dict[str, Any]]]] = {}
+    for res in sorted((root / "fingers").glob("*/*/result.json")):
+        try:
+            doc = json.loads(res.read_text())
+        except (OSError, ValueError):
+            continue
+        oid = by_key.get(doc.get("object_key"))
+        if oid is None or doc.get("status") != "ok":
+            continue
+        entry = doc.get("entry") or {}
+        if not all((res.parent / n).is_file() for n in (entry.get("files") or {})):
+            continue
+        d = doc.get("design") or {}
+        rank = (abs(float(d.get("yaw_deg", 0.0))) + (0 if d.get("clearance_mm") == 1.0 else 0.5),
+                float(d.get("clearance_mm", 0.0)))
+        found.setdefault(oid, []).append((rank, res.parent, doc))
+    return {oid: min(c, key=lambda x: x[0])[1:] for oid, c in found.items()}
+
+
+def _render_pair(renderer: Renderer, e: dict[str, Any], visual: Path, folder: Path, doc: dict[str, Any],
+                 png: Path, colour: tuple[float, ...]) -> None:
+    """The object at its design pose between its two fingers, each pulled back
+    ``FINGER_SPREAD_M`` along the closing axis."""
+    entry = doc["entry"]
+    pose = entry["object_pose"]
+    parts = [(visual, pose["position"], pose["quaternion"], colour)]
+    for j, jaw in enumerate(entry["jaws"]):
+        s = 1.0 if j == 0 else -1.0
+        o = list(jaw["origin_m"])
+        o[1] += s * FINGER_SPREAD_M
+        parts.append((folder / jaw["visual"], o, [0.0, 0.0, 0.0, 1.0], FINGER_COLOUR))
+    height = float((e.get("extents_m") or [0, 0, 0.05])[2])
+    renderer.render_scene(parts, png, [0.0, 0.0, max(0.02, 0.5 * height)], distance=0.22)
+
+
+def _card(e: dict[str, Any], thumb: str | None, error: str | None,
+          fingers: tuple[str | None, str] | None = None) -> str:
     esc = html.escape
     src = e.get("source") or {}
     d = e.get("descriptors") or {}
@@ -101,12 +194,22 @@ def _card(e: dict[str, Any], thumb: str | None, error: str | None) -> str:
     dup = e.get("duplicate_group")
     img = (f'<img src="{esc(thumb)}" alt="{esc(e["id"])}" width="{THUMB_PX}" height="{THUMB_PX}">'
            if thumb else f'<div class="noimg">{esc(error or "no thumbnail")}</div>')
+    wide = ""
+    if fingers is not None:
+        fthumb, label = fingers
+        img = (f'<div class="pair">{img}'
+               + (f'<img class="fingers" src="{esc(fthumb)}" alt="{esc(e["id"])} imprint fingers" '
+                  f'width="{THUMB_PX}" height="{THUMB_PX}">' if fthumb
+                  else f'<div class="noimg">{esc(label)}</div>')
+               + "</div>")
+        wide = " wide"
     return (
-        f'<figure class="obj" data-id="{esc(e["id"])}">{img}<figcaption>'
+        f'<figure class="obj{wide}" data-id="{esc(e["id"])}">{img}<figcaption>'
         f'<b>{esc(e["id"])}</b> {tags}<br>'
         f'{esc(str(src.get("dataset", "")))} · {esc(str(src.get("license", "unknown")))}<br>'
         f'<small>{esc(facts)}</small>'
         + (f'<br><small>duplicate group {esc(dup)}</small>' if dup else "")
+        + (f'<br><small class="fingers">{esc(fingers[1])}</small>' if fingers is not None else "")
         + "</figcaption></figure>"
     )
 
@@ -117,6 +220,7 @@ h2{border-bottom:1px solid #ccc;padding-bottom:.2em}
 .grid{display:flex;flex-wrap:wrap;gap:10px}
 figure.obj{margin:0;width:180px;border:1px solid #ddd;padding:6px;font-size:12px;overflow-wrap:anywhere}
 figure.obj img{display:block;margin:auto}
+figure.obj.wide{width:350px}.pair{display:flex;gap:6px;justify-content:center}
 .noimg{width:160px;height:160px;background:#eee;font-size:11px;display:flex;align-items:center}
 .tag{border-radius:3px;padding:0 3px;color:#fff;background:#777}
 .tag.chal-h{background:#3f73d9}.tag.chal-t{background:#e68026}
@@ -157,6 +261,7 @@ def write_gallery(manifest_path: Path, out_dir: Path, force: bool = False) -> Pa
     thumbs.mkdir(parents=True, exist_ok=True)
     objects = sorted(m.get("objects", []), key=lambda e: e["id"])
     cards: dict[str, dict[str, list[str]]] = {}
+    pairs = finger_pairs(manifest_path, m)
     renderer = None
     try:
         for e in objects:
@@ -174,9 +279,25 @@ def write_gallery(manifest_path: Path, out_dir: Path, force: bool = False) -> Pa
                 except Exception as err:  # noqa: BLE001 - one bad mesh leaves a card without picture
                     thumb, error = None, f"render failed: {err}"
                     log.warning("%s: %s", e["id"], error)
+            fingers = None
+            if e["id"] in pairs:
+                folder, doc = pairs[e["id"]]
+                d = doc.get("design") or {}
+                label = f"imprint fingers: yaw {d.get('yaw_deg', 0):g} deg, clearance {d.get('clearance_mm', 0):g} mm"
+                fname = f"{doc['key'][:20]}-fingers.png"
+                fpng = thumbs / fname
+                fingers = (f"thumbs/{fname}", label)
+                if force or not fpng.is_file():
+                    try:
+                        if renderer is None:
+                            renderer = Renderer()
+                        _render_pair(renderer, e, resolve_path(manifest_path, e["visual"]), folder, doc, fpng, colour)
+                    except Exception as err:  # noqa: BLE001 - a card without the pair's picture
+                        fingers = (None, f"{label} (render failed: {err})")
+                        log.warning("%s fingers: %s", e["id"], err)
             split = str(e.get("split")) if e.get("split") is not None else "none"
             group = " + ".join(t for t in tags) or "untagged"
-            cards.setdefault(split, {}).setdefault(group, []).append(_card(e, thumb, error))
+            cards.setdefault(split, {}).setdefault(group, []).append(_card(e, thumb, error, fingers))
     finally:
         if renderer is not None:
             renderer.close()

@@ -375,6 +375,7 @@ def _design_one(entry: dict[str, Any], manifest_path: Path, cfg: FingerConfig, d
         block = float(np.prod(jaw_box(spec, j)[1]))
         jaws.append({
             "visual": visual, "collision": names, "face_offset_m": round(g, 9),
+            "origin_m": [0.0, s * round(g, 9), spec.center_height_m],
             "volume_m3": float(finger.volume), "block_volume_m3": block,
             "cavity_volume_m3": block - float(finger.volume), "faces": int(len(finger.faces)),
             "flat": not parts,
@@ -390,7 +391,9 @@ def _design_one(entry: dict[str, Any], manifest_path: Path, cfg: FingerConfig, d
         for n in [jw["visual"], *jw["collision"]]:
             files[n] = sha256_file(odir / n)
     files["pair.urdf"] = sha256_file(odir / "pair.urdf")
-    return {"jaws": jaws, "pair_urdf": "pair.urdf", "files": files}
+    pos, quat = design_object_pose(entry, manifest_path, cfg)
+    return {"jaws": jaws, "pair_urdf": "pair.urdf", "files": files,
+            "object_pose": {"position": [float(v) for v in pos], "quaternion": [float(v) for v in quat]}}
 
 
 def find_pair(entry: dict[str, Any], manifest_path: Path, cfg: FingerConfig | None = None,
