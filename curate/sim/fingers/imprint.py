@@ -357,6 +357,10 @@ def _design_one(entry: dict[str, Any], manifest_path: Path, cfg: FingerConfig, d
     meshes: list[tuple[str, tuple[str, ...]]] = []
     for j in (0, 1):
         g = face_offset(hulls_palm, j, c, spec)
+        reach = max(float(((1.0 if j == 0 else -1.0) * h[:, 1]).max()) for h in hulls_palm)
+        if reach + c > spec.travel_m:
+            raise CurateError(f"jaw {j}: the object reaches {reach * 1000:.1f} mm from the centre plane: it does "
+                              f"not fit between the open jaws ({spec.travel_m * 1000:.0f} mm) with the clearance")
         parts = cavity_parts(hulls_palm, j, g, c, spec)
         finger = carve(j, parts, spec)
         try:
