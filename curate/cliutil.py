@@ -22,7 +22,7 @@ def field_docs(cls: type) -> dict[str, str]:
     return dict(_field_docs(cls))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _field_docs(cls: type) -> dict[str, str]:
     # Parsing a class's source costs about 10 ms, and the CLI parser reads some 70 classes
     # every time it is built (each command of a test run in this process builds it anew).
