@@ -52,8 +52,9 @@ from curate.config import DecomposeConfig
 from curate.errors import CurateError
 from curate.sim.gripper import GripperSpec, jaw_box
 
-FINGER_VERSION = "1"
-"""Bumped when the design or the files written change (part of every key)."""
+FINGER_VERSION = "2"
+"""Bumped when the design or the files written change (part of every key). 2: a cavity part
+whose qhull hull is not a closed volume is taken from manifold3d's hull instead."""
 FACE_GAP_MM = 2.0
 """Each face stops ``clearance + FACE_GAP_MM`` from the centre plane at the design pose: after
 the jaws close the clearance onto the object, the faces are still 2 x this apart, so the jaws
@@ -249,7 +250,6 @@ def cavity_parts(hulls_palm: list[np.ndarray], jaw: int, offset_m: float, cleara
                  spec: GripperSpec) -> list[Any]:
     """The cavity of jaw ``jaw`` in its link frame at the design pose: per object hull that
     reaches the block, the convex hull of (hull + ball polytope + closing segment)."""
-    import trimesh
 
     s = 1.0 if jaw == 0 else -1.0
     origin = np.array([0.0, s * offset_m, 0.0])
@@ -264,8 +264,28 @@ def cavity_parts(hulls_palm: list[np.ndarray], jaw: int, offset_m: float, cleara
         pts = np.concatenate([grown, grown + sweep])
         if (pts.max(axis=0) <= lo).any() or (pts.min(axis=0) >= hi).any():
             continue  # does not reach this block
-        parts.append(trimesh.convex.convex_hull(pts))
+        parts.append(convex_volume(pts))
     return parts
+
+
+def convex_volume(pts: np.ndarray) -> Any:
+    """The convex hull of ``pts`` (n, 3) as a closed trimesh volume.
+
+    qhull through trimesh, which on some grown hulls (hundreds of nearly coincident points,
+    e.g. ``pybullet/random_088``) returns a surface that is not closed, and manifold3d's
+    boolean then refuses it ("Not all meshes are volumes"); manifold3d's own hull of the same
+    points is closed, and is taken in that case."""
+    import manifold3d
+    import trimesh
+
+    hull = trimesh.convex.convex_hull(pts)
+    if hull.is_volume:
+        return hull
+    m = manifold3d.Manifold.hull_points(np.ascontiguousarray(pts, dtype=np.float64)).to_mesh()
+    out = trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3], np.asarray(m.tri_verts))
+    if not out.is_volume:
+        raise CurateError("a grown object hull is not a closed volume under qhull or manifold3d")
+    return out
 
 
 def carve(jaw: int, parts: list[Any], spec: GripperSpec) -> Any:
