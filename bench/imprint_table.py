@@ -6,9 +6,10 @@
         [--workers 2] [--out docs/benchmark/paper_embedded/imprint]
 
 Every row runs one episode per object at each yaw offset (the object turned by the offset, the
-fingers designed at 0 deg), seed 0, through ``curate eval --sweep yaw``: the same objects, yaws
+fingers designed at 0 deg), seed 0, through ``curate eval --sweep yaw-offset``
+(``EnvConfig.yaw_offset_deg``): the same objects, yaws
 and seeds for every row. The fingers must have been built first
-(``curate fingers imprint M --split S``). For each split it writes the sweep under
+(``curate fingers imprint M --split S``). For each split it writes the sweep (tables, no logs) under
 ``OUT/<split>/`` and prints, and writes as ``OUT/README.md`` and ``OUT/imprint.json``:
 
 - S [95% Wilson interval] per row and offset;
@@ -36,12 +37,13 @@ def _safe(split: str) -> str:
 
 
 def run_split(args: argparse.Namespace, split: str) -> dict[str, list[dict[str, Any]]]:
-    """Each policy's tables over the offsets (``sweep-yaw.json``'s ``policies``)."""
+    """Each policy's tables over the offsets (``sweep-yaw-offset.json``'s ``policies``)."""
     out = Path(args.out) / _safe(split)
-    summary = out / "sweep-yaw.json"
+    summary = out / "sweep-yaw-offset.json"
     if not summary.is_file() or args.rerun:
         cmd = [sys.executable, "-m", "curate.cli", "eval", "--manifest", args.manifest, "--split", split,
-               *[a for pol in args.policies for a in ("--policy", pol)], "--sweep", "yaw", "--sweep-values", *map(str, args.offsets),
+               *[a for pol in args.policies for a in ("--policy", pol)], "--sweep", "yaw-offset",
+               "--sweep-values", *map(str, args.offsets), "--no-log",
                "--workers", str(args.workers), "--seed", "0", "--out", str(out), "--no-progress"]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return json.loads(summary.read_text())["policies"]

@@ -34,6 +34,7 @@ SPLIT_HELP = "train, test, tag:chal-h, tag:chal-t, all, or any split name in the
 # name -> (EnvConfig field, default values, unit for the plot)
 SWEEPS: dict[str, tuple[str, tuple[float, ...], str]] = {
     "yaw": ("yaw_range_deg", (0.0, 10.0, 20.0, 30.0, 40.0, 50.0), "object yaw range (± deg)"),
+    "yaw-offset": ("yaw_offset_deg", (0.0, -5.0, 5.0, -15.0, 15.0, -45.0, 45.0), "object yaw offset (deg)"),
     "friction": ("object_lateral_friction", (0.0, 0.1, 0.2, 0.4, 0.6, 0.8, 1.0), "object lateral friction"),
     "force": ("force_n", (0.1, 0.25, 0.5, 1.0, 2.0), "grasp force (N)"),
     "grid": ("grid", (3, 4, 5), "pins per finger side"),
@@ -71,9 +72,17 @@ def episode_seed(seed: int, episode: int) -> int:
     return derive_seed(seed, "episode", str(episode))
 
 
+RECORDED_WHEN_SET = frozenset({"fingers", "imprint_yaw_deg", "imprint_clearance_mm", "yaw_offset_deg"})
+"""EnvConfig fields added after the published tables: a table records them only when they
+differ from their default, so a baseline re-run gives the same eval.json bytes as before they
+existed (issue #31). Readers fill an absent field with its default."""
+
+
 def env_config_dict(config: Any) -> dict[str, Any]:
     d = dataclasses.asdict(config)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()
+            if not (k in RECORDED_WHEN_SET and v == defaults.get(k))}
 
 
 # --------------------------------------------------------------------------- workers

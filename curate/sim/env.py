@@ -100,6 +100,10 @@ class EnvConfig:
     the gripper, nothing else (docs/physics.md, "Calibration")."""
     yaw_range_deg: float = 0.0
     """Random object rotation about z at reset, uniform in +-range degrees (rotation sweeps)."""
+    yaw_offset_deg: float = 0.0
+    """A fixed rotation about z added to the seeded yaw at reset, degrees: the robustness
+    offsets of a table (``curate eval --sweep yaw-offset``). An explicit ``yaw_deg`` reset
+    option (replays, the expert's units) is taken as it is."""
     lift_height_m: float = 0.30
     """How high the gripper lifts to test the grasp (paper: 30 cm)."""
     hold_s: float = 1.0
@@ -493,7 +497,7 @@ class PinPressionEnv(gymnasium.Env):
         else:
             entry = self._objects[int(self.np_random.integers(len(self._objects)))]
         r = self.config.yaw_range_deg
-        yaw = float(self.np_random.uniform(-r, r)) if r > 0 else 0.0
+        yaw = (float(self.np_random.uniform(-r, r)) if r > 0 else 0.0) + self.config.yaw_offset_deg
         if options.get("yaw_deg") is not None:
             # An explicit yaw (for measurements and replays) wins over the seeded draw.
             yaw = float(options["yaw_deg"])
