@@ -10,7 +10,7 @@ fingers designed at 0 deg), seed 0, through ``curate eval --sweep yaw-offset``
 (``EnvConfig.yaw_offset_deg``): the same objects, yaws
 and seeds for every row. The fingers must have been built first
 (``curate fingers imprint M --split S``). For each split it writes the sweep (tables, no logs) under
-``OUT/<split>/`` and prints, and writes as ``OUT/README.md`` and ``OUT/imprint.json``:
+``OUT/<split>/<row>/yaw_offset_deg=V/`` and prints, and writes as ``OUT/README.md`` and ``OUT/imprint.json``:
 
 - S [95% Wilson interval] per row and offset;
 - paired tests per offset (the same object, seed and yaw): imprint against wsg50, and
@@ -37,16 +37,27 @@ def _safe(split: str) -> str:
 
 
 def run_split(args: argparse.Namespace, split: str) -> dict[str, list[dict[str, Any]]]:
-    """Each policy's tables over the offsets (``sweep-yaw-offset.json``'s ``policies``)."""
+    """Each row's tables over the offsets, by the policy name the tables carry. The sweep is
+    run unless every row's ``<row>/yaw_offset_deg=V/table.json`` is there already; the
+    sweep's own summary JSON, a copy of those tables, is not kept."""
+    from curate.evaluation.eval import safe_name
+
     out = Path(args.out) / _safe(split)
-    summary = out / "sweep-yaw-offset.json"
-    if not summary.is_file() or args.rerun:
+    paths = {pol: [out / safe_name(pol) / safe_name(f"yaw_offset_deg={float(v)}") / "table.json" for v in args.offsets]
+             for pol in args.policies}
+    if args.rerun or not all(p.is_file() for ps in paths.values() for p in ps):
         cmd = [sys.executable, "-m", "curate.cli", "eval", "--manifest", args.manifest, "--split", split,
                *[a for pol in args.policies for a in ("--policy", pol)], "--sweep", "yaw-offset",
                "--sweep-values", *map(str, args.offsets), "--no-log",
                "--workers", str(args.workers), "--seed", "0", "--out", str(out), "--no-progress"]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return json.loads(summary.read_text())["policies"]
+        for junk in [out / "sweep-yaw-offset.json", *out.glob("*/sweep-yaw-offset.json")]:
+            junk.unlink(missing_ok=True)
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for ps in paths.values():
+        tables = [json.loads(p.read_text()) for p in ps]
+        runs[tables[0]["policy"]] = tables
+    return runs
 
 
 def outcomes(table: dict[str, Any]) -> dict[tuple[str, int], bool]:
