@@ -62,8 +62,6 @@ class Renderer:
                      out_png: Path, target: list[float], distance: float = 0.2) -> None:
         """Render meshes placed in the world (``(mesh, position, quaternion xyzw, colour)``
         each) into ``out_png``, looking at ``target``."""
-        import numpy as np
-        from PIL import Image
 
         p = self.p
         bodies = []
@@ -77,16 +75,24 @@ class Renderer:
                     raise RuntimeError(f"pybullet could not load {mesh}")
                 bodies.append(p.createMultiBody(baseMass=0, baseVisualShapeIndex=vis, basePosition=list(pos),
                                                 baseOrientation=list(quat), physicsClientId=self.cid))
-            view = p.computeViewMatrixFromYawPitchRoll(target, distance, 55.0, -25.0, 0.0, 2,
-                                                       physicsClientId=self.cid)
-            proj = p.computeProjectionMatrixFOV(40.0, 1.0, 0.01, 1.0, physicsClientId=self.cid)
-            _, _, rgba, _, _ = p.getCameraImage(
-                self.size, self.size, view, proj, renderer=p.ER_TINY_RENDERER,
-                lightDirection=[0.4, -0.6, 1.0], shadow=1, physicsClientId=self.cid,
-            )
+            self._shoot(out_png, target, distance, 55.0, -25.0)
         finally:
             for b in bodies:
                 p.removeBody(b, physicsClientId=self.cid)
+
+    def _shoot(self, out_png: Path, target: list[float], distance: float, yaw: float, pitch: float) -> None:
+        """The current scene from ``distance`` at ``yaw`` / ``pitch`` (degrees) around
+        ``target``, with the tiny renderer, written atomically to ``out_png``."""
+        import numpy as np
+        from PIL import Image
+
+        p = self.p
+        view = p.computeViewMatrixFromYawPitchRoll(target, distance, yaw, pitch, 0.0, 2, physicsClientId=self.cid)
+        proj = p.computeProjectionMatrixFOV(40.0, 1.0, 0.01, 1.0, physicsClientId=self.cid)
+        _, _, rgba, _, _ = p.getCameraImage(
+            self.size, self.size, view, proj, renderer=p.ER_TINY_RENDERER,
+            lightDirection=[0.4, -0.6, 1.0], shadow=1, physicsClientId=self.cid,
+        )
         img = np.asarray(rgba, dtype=np.uint8).reshape(self.size, self.size, 4)[:, :, :3]
         out_png.parent.mkdir(parents=True, exist_ok=True)
         tmp = out_png.with_name(out_png.name + ".tmp")
@@ -95,8 +101,6 @@ class Renderer:
 
     def render(self, mesh_path: Path, out_png: Path, colour: tuple[float, ...], height_m: float) -> None:
         """Render ``mesh_path`` (object frame, z up, resting on z = 0) into ``out_png``."""
-        import numpy as np
-        from PIL import Image
 
         p = self.p
         if not Path(mesh_path).is_file():
@@ -108,21 +112,9 @@ class Renderer:
             raise RuntimeError(f"pybullet could not load {mesh_path}")
         body = p.createMultiBody(baseMass=0, baseVisualShapeIndex=vis, physicsClientId=self.cid)
         try:
-            target = [0.0, 0.0, max(0.005, 0.5 * height_m)]
-            view = p.computeViewMatrixFromYawPitchRoll(target, 0.13, 35.0, -30.0, 0.0, 2,
-                                                       physicsClientId=self.cid)
-            proj = p.computeProjectionMatrixFOV(40.0, 1.0, 0.01, 1.0, physicsClientId=self.cid)
-            _, _, rgba, _, _ = p.getCameraImage(
-                self.size, self.size, view, proj, renderer=p.ER_TINY_RENDERER,
-                lightDirection=[0.4, -0.6, 1.0], shadow=1, physicsClientId=self.cid,
-            )
+            self._shoot(out_png, [0.0, 0.0, max(0.005, 0.5 * height_m)], 0.13, 35.0, -30.0)
         finally:
             p.removeBody(body, physicsClientId=self.cid)
-        img = np.asarray(rgba, dtype=np.uint8).reshape(self.size, self.size, 4)[:, :, :3]
-        out_png.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out_png.with_name(out_png.name + ".tmp")
-        Image.fromarray(img).save(tmp, format="PNG")
-        tmp.replace(out_png)
 
 
 def _fmt(v: Any) -> str:
