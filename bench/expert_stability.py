@@ -38,9 +38,9 @@ _W: dict[str, Any] = {}
 
 
 def _init(manifest: str, split: str) -> None:
-    from curate.sim.env import EnvConfig, PinPressionEnv
+    from curate.rl.expert.table import expert_env
 
-    _W["env"] = PinPressionEnv(manifest, split=split, config=EnvConfig(gripper="pin", mode="gwl"))
+    _W["env"] = expert_env(manifest, split)
     _W["pols"] = {}
 
 

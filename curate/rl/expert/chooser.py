@@ -99,9 +99,9 @@ _W: dict[str, Any] = {}
 
 
 def _init_reset(manifest: str, split: str) -> None:
-    from curate.sim.env import EnvConfig, PinPressionEnv
+    from curate.rl.expert.table import expert_env
 
-    _W["env"] = PinPressionEnv(manifest, split=split, config=EnvConfig(gripper="pin", mode="gwl"))
+    _W["env"] = expert_env(manifest, split)
 
 
 def _first_obs(unit: tuple[str, int, float, int]) -> tuple[str, int, np.ndarray]:
@@ -331,9 +331,9 @@ _V: dict[str, Any] = {}
 
 
 def _init_val(manifest: str, split: str, folder: str) -> None:
-    from curate.sim.env import EnvConfig, PinPressionEnv
+    from curate.rl.expert.table import expert_env
 
-    _V["env"] = PinPressionEnv(manifest, split=split, config=EnvConfig(gripper="pin", mode="gwl"))
+    _V["env"] = expert_env(manifest, split)
     _V["pol"] = load_chooser(folder)
 
 

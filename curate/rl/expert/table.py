@@ -87,11 +87,18 @@ def unit_seed(seed: int, object_id: str, j: int) -> int:
 _W: dict[str, Any] = {}
 
 
-def _init(manifest: str, split: str, names: list[str]) -> None:
-    from curate.rl.expert.candidates import make_policy
+def expert_env(manifest: str, split: str) -> Any:
+    """The env every expert episode runs in (the table's, the chooser's first observations and
+    validation, the stability check's reruns): today's default physics, pin gripper, ``gwl``."""
     from curate.sim.env import EnvConfig, PinPressionEnv
 
-    _W["env"] = PinPressionEnv(manifest, split=split, config=EnvConfig(gripper="pin", mode="gwl"))
+    return PinPressionEnv(manifest, split=split, config=EnvConfig(gripper="pin", mode="gwl"))
+
+
+def _init(manifest: str, split: str, names: list[str]) -> None:
+    from curate.rl.expert.candidates import make_policy
+
+    _W["env"] = expert_env(manifest, split)
     _W["pols"] = {n: make_policy(n) for n in names}
 
 
