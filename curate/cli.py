@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-student": ("curate.rl.cli", "distil a trained policy into the camera student with DAgger (depth image + pins)"),
     "expert": ("curate.rl.expert.cli", "run candidate grasps on every (object, yaw) of a split into a Parquet table (docs/expert.md)"),
     "train-chooser": ("curate.rl.expert.chooser", "fit the chooser (P(hold) per candidate from the first observation) on expert tables, and validate it (docs/expert.md)"),
+    "expert-validate": ("curate.rl.expert.cli", "run a policy on an expert table's episodes, paired with its passive and its oracle (docs/expert.md)"),
     "logs": ("curate.episodes.cli", "inspect, score, replay, analyse and recover MCAP episode logs"),
     "train-encoder": ("curate.rl.encoders.cli", "train the DGCNN object encoder once on a manifest's train split"),
 }

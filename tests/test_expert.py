@@ -178,23 +178,30 @@ def test_sigterm_stops_a_stretch_with_its_record(manifest, tmp_path):
     assert (out / "summary.md").is_file()
 
 
-def test_chooser_fits_cross_validates_loads_and_validates_paired(manifest, tmp_path):
-    from curate.rl.expert.chooser import ChooserPolicy, choose
-
+@pytest.fixture(scope="module")
+def tables(manifest, tmp_path_factory):
+    """A fit table (train, 2 yaws) and a validation table (test, 1 yaw), 3 candidates each."""
+    root = tmp_path_factory.mktemp("tables")
     cands = ["--candidates", "passive", "scripted:all-2", "scripted:bottom1-1-air2", "--workers", "1", "--no-progress"]
     assert main(["expert", "--manifest", str(manifest), "--split", "train", "--yaws", "2",
-                 "--out", str(tmp_path / "fit"), *cands]) == 0
+                 "--out", str(root / "fit"), *cands]) == 0
     assert main(["expert", "--manifest", str(manifest), "--split", "test", "--yaws", "1",
-                 "--out", str(tmp_path / "val"), *cands]) == 0
+                 "--out", str(root / "val"), *cands]) == 0
+    return root
+
+
+def test_chooser_fits_cross_validates_loads_and_validates_paired(manifest, tables, tmp_path):
+    from curate.rl.expert.chooser import ChooserPolicy, choose
+
     out = tmp_path / "pol"
-    base = ["train-chooser", "--table", str(tmp_path / "fit"), "--val-table", str(tmp_path / "val"),
+    base = ["train-chooser", "--table", str(tables / "fit"), "--val-table", str(tables / "val"),
             "--epochs", "30", "--margins", "0", "1", "--workers", "1", "--out", str(out)]
     # The validation objects may not be fitted on.
     with pytest.raises(CurateError, match="share 1 objects"):
         from curate.cliutil import dataclass_from_args  # noqa: F401
         from curate.rl.expert.chooser import ChooserConfig, train_chooser
 
-        train_chooser(ChooserConfig(table=[str(tmp_path / "fit")], fit_split="all", val_table=str(tmp_path / "val"),
+        train_chooser(ChooserConfig(table=[str(tables / "fit")], fit_split="all", val_table=str(tables / "val"),
                                     out=str(out), workers=1))
     assert main([*base, "--fit-split", "train"]) == 0
     cfg = json.loads((out / "config.json").read_text())
@@ -211,6 +218,53 @@ def test_chooser_fits_cross_validates_loads_and_validates_paired(manifest, tmp_p
     # the rule: the best only when it beats passive by more than the margin
     p = np.array([[0.5, 0.7, 0.6], [0.5, 0.55, 0.2]])
     assert choose(p, 0.1).tolist() == [1, 0] and choose(p, 0.0).tolist() == [1, 1]
+
+
+def test_expert_validate_pairs_a_policy_with_the_tables_passive(tables, tmp_path, capsys):
+    out = tmp_path / "v.json"
+    assert main(["expert-validate", "--policy", "passive", "--table", str(tables / "val"), "--workers", "1",
+                 "--out", str(out)]) == 0
+    v = json.loads(out.read_text())
+    # passive replayed on the table's own passive episode holds exactly where it held there
+    assert v["units"] == 1 and (v["wins"], v["losses"]) == (0, 0) and v["policy"] == v["passive"]
+    assert v["per_unit"][0]["success"] == v["per_unit"][0]["passive"]
+    assert "passive: 1 episodes on 1 objects" in capsys.readouterr().out
+    assert main(["expert-validate", "--policy", "passive", "--table", str(tmp_path), "--workers", "1"]) == 2
+
+
+def test_sac_from_the_expert_clones_the_held_units_and_keeps_them_apart(manifest, tables, tmp_path):
+    """--warm-start expert: each held train unit's most reliable held candidate is replayed and
+    cloned, passive beside it where passive lost; with --demo-share they sit in a buffer of their
+    own that gives that share of every batch, and a resume refills it from the cache."""
+    from curate.rl.config import SACConfig
+    from curate.rl.train import TrainConfig, Trainer
+
+    rows = Table(tables / "fit", 256).load()
+    held_units = {(r["object"], r["yaw_index"]) for r in rows if r["success"]}
+    lost_by_passive = {(r["object"], r["yaw_index"]) for r in rows if r["candidate"] == "passive" and not r["success"]}
+    cfg = TrainConfig(manifest=str(manifest), out=str(tmp_path / "run"), split="train", stage="2",
+                      ablation="no_curriculum_no_pre", steps=4, workers=0, warm_start="expert",
+                      expert_table=str(tables / "fit"), demo_share=0.5, bc_updates=3, critic_warmup_updates=2,
+                      learning_starts=1, val_split="", final_eval=False, tensorboard=False, progress=False,
+                      log_share=0.0)
+    sac = SACConfig(critic_layernorm=True, batch_size=8, hidden=32)
+    tr = Trainer(cfg, sac)
+    tr.run()
+    ws = json.loads((tmp_path / "run" / "warm_start.json").read_text())
+    assert ws["source"] == "expert" and ws["cloned_episodes"] == len(held_units)
+    assert ws["episodes"] == len(held_units) + len(held_units & lost_by_passive)
+    assert ws["success"] == pytest.approx(len(held_units) / ws["episodes"])  # the replays hold as the table did
+    assert (tmp_path / "run" / "warm_start.safetensors").is_file()
+    assert any(isinstance(m, __import__("torch").nn.LayerNorm) for m in tr.sac.q1.body.modules())
+    assert tr.sampler.buffers[-1] is tr.demo_buf and tr.sampler.shares[-1] == 0.5
+    n_demo = len(tr.demo_buf)
+    episodes = (tmp_path / "run" / "episodes.jsonl").read_text().count('"demo": true')
+    with pytest.raises(CurateError, match="expert-table"):
+        Trainer(TrainConfig(manifest=str(manifest), out=str(tmp_path / "x"), warm_start="expert"), sac)
+    again = Trainer(TrainConfig(**{**cfg.__dict__, "steps": 40, "resume": True}), sac)
+    again.run()
+    assert len(again.demo_buf) == n_demo  # from the cache: no demonstration ran again
+    assert (tmp_path / "run" / "episodes.jsonl").read_text().count('"demo": true') == episodes
 
 
 def test_cross_validation_finds_a_learnable_choice_and_margin_one_is_passive():

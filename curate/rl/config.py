@@ -51,6 +51,9 @@ class SACConfig:
     of Nair et al. 2018), so the actor may leave a demonstration wherever it has found better."""
     grad_clip: float = 10.0
     """Gradient-norm clip of every network."""
+    critic_layernorm: bool = False
+    """LayerNorm in the critics' hidden layers (RLPD's recipe for learning beside prior data;
+    off: the paper's critics). The actor is unchanged, so policy folders load either way."""
 
 
 CAMERA_FIELDS = ("camera_width", "camera_height", "camera_vfov_deg", "camera_standoff_m",

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -171,24 +172,31 @@ class CurriculumMixin:
     def warm_start_on(self) -> bool:
         if self.ablation.warm_start is not None:
             return self.ablation.warm_start
-        return self.cfg.warm_start == "scripted"
+        return self.cfg.warm_start in ("scripted", "expert")
 
     # -- warm start ------------------------------------------------------------------------
     def warm_start(self) -> None:
-        """Scripted demonstrations into the FIFO buffer, behaviour cloning on the chosen
-        strategy of each object, critic-only updates, then a first validation
-        (docs/training.md)."""
-        outs = self.demonstrations()
-        chosen = choose_demonstrations(outs, self.cfg.clone)
+        """Demonstrations into the FIFO buffer (or the fixed demonstration buffer with
+        ``demo_share``), behaviour cloning on the chosen ones, critic-only updates, then a
+        first validation (docs/training.md). The cloned actor is also kept as
+        ``warm_start.safetensors``: the distilled generalist, before any SAC update."""
+        from curate.rl import checkpoint as ck
+
+        outs, picked = self.chosen_demonstrations()
+        fill = self.demo_fill(outs)
+        keep = {id(o) for o in picked}
         for o in outs:
-            self.add_episode(o, "1", self.self_buf, demo=True,
-                             clone=o.task.policy in chosen.get(o.task.object_id, ()))
-        summary = {oid: sorted(v) for oid, v in chosen.items()}
+            self.add_episode(o, "1", fill, demo=True, clone=id(o) in keep)
         with open(self.out / "warm_start.json", "w") as fh:
-            json.dump({"episodes": len(outs), "success": float(np.mean([o.result["success"] for o in outs])),
-                       "chosen": summary}, fh, indent=1)
-        self.clone(outs, chosen)
+            json.dump({"source": self.cfg.warm_start, "episodes": len(outs),
+                       "success": float(np.mean([o.result["success"] for o in outs])) if outs else 0.0,
+                       "cloned_episodes": len(picked),
+                       "chosen": demonstration_summary(picked)}, fh, indent=1)
+        self.clone(picked)
+        ck.save_actor(self, self.out / "warm_start.safetensors")
         self.sampler.buffers = [self.self_buf, self.pre_buf]
+        self.sampler.shares = None
+        self.with_demo_share()
         for _ in range(self.cfg.critic_warmup_updates):
             self.sac.update(self.sampler.sample(self.sac_cfg.batch_size), update_actor=False)
             self.progress.updates += 1
@@ -196,41 +204,93 @@ class CurriculumMixin:
         self.publish()
         self.validate_and_keep()
 
-    def demonstrations(self) -> list[Any]:
-        """One scripted episode per train object, strategy and demo yaw; cached on disk by
-        everything that decides them, so ablation runs share one collection."""
+    def chosen_demonstrations(self) -> tuple[list[Any], list[Any]]:
+        """The warm start's episodes and the ones the actor clones."""
+        if self.cfg.warm_start == "expert":
+            outs = self.expert_demonstrations()
+            return outs, [o for o in outs if o.task.stage == "demo" and o.result["success"]]
+        outs = self.demonstrations()
+        chosen = choose_demonstrations(outs, self.cfg.clone)
+        return outs, [o for o in outs if o.task.policy in chosen.get(o.task.object_id, ())]
+
+    def demo_fill(self, outs: list[Any]) -> Any:
+        """Where the demonstrations go: the FIFO buffer, or (``demo_share``) a buffer of their own."""
+        from curate.rl.buffers import ReplayBuffer
+
+        if self.cfg.demo_share <= 0:
+            return self.self_buf
+        self.demo_buf = ReplayBuffer(max(1, sum(len(o.action) for o in outs)), self.layout)
+        return self.demo_buf
+
+    def refill_demonstrations(self) -> None:
+        """A resumed run with ``demo_share``: the demonstration buffer again, from the cache
+        (the checkpoint does not hold it; the episodes are run again only if the cache is gone)."""
+        outs, picked = self.chosen_demonstrations()
+        fill = self.demo_fill(outs)
+        keep = {id(o) for o in picked}
+        for o in outs:
+            self.store(o, "1", fill, id(o) in keep)
+
+    def expert_demonstrations(self) -> list[Any]:
+        """Each train (object, yaw) unit of ``--expert-table``: of its held candidates the most
+        reliable over the table (:func:`reliability`), replayed on the unit's episode, and
+        where passive lost that unit,
+        passive too (stage ``demo-passive``, never cloned: it shows the critics what the rescue
+        is worth). Cached on disk like the scripted demonstrations."""
         from tqdm import tqdm
 
         from curate.rl import demos
+        from curate.rl.expert.table import Table
         from curate.rl.rollout import Task
 
-        names = self.demo_strategy_names()
-        tasks = []
-        for oid in self.train_ids:
-            for name in names:
-                for yaw_i, yaw in enumerate(self.cfg.demo_yaws):
-                    tasks.append(Task(episode=-1 - len(tasks), stage="demo", object_id=oid,
-                                      seed=derive_seed(self.cfg.seed, "demo", oid, name, str(yaw_i)),
-                                      mode="gwl", policy=f"scripted:{name}", yaw=float(yaw)))
+        folder = Path(self.cfg.expert_table)
+        rows = Table(folder, 256).load()
+        train = set(self.train_ids)
+        units: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
+        for r in rows:
+            if r["object"] in train:
+                units.setdefault((r["object"], int(r["yaw_index"])), {})[r["candidate"]] = r
+        if not units:
+            raise CurateError(f"{folder}: the expert table has no unit on the objects of --split {self.cfg.split}")
+        tasks: list[Any] = []
+
+        def task(r: dict[str, Any], stage: str) -> Any:
+            return Task(episode=-1 - len(tasks), stage=stage, object_id=r["object"], seed=int(r["seed"]),
+                        mode="gwl", policy=r["candidate"], yaw=float(r["yaw_deg"]),
+                        press=None if r.get("press") is None else [float(v) for v in r["press"]],
+                        ground_steps=int(r.get("ground_steps") or 0))
+
+        rank = reliability([r for by in units.values() for r in by.values()])
+        for key in sorted(units):
+            by = units[key]
+            held = [c for c, r in by.items() if r["success"]]
+            if not held:
+                continue
+            # The globally most reliable of the held candidates, not the unit's best by Q1:
+            # cloning many strategies blends them (docs/training.md), so the demonstrations
+            # keep to as few as the rescues need (passive wherever it held).
+            best = by[max(held, key=lambda c: rank[c])]
+            tasks.append(task(best, "demo"))
+            if best["candidate"] != "passive" and "passive" in by and not by["passive"]["success"]:
+                tasks.append(task(by["passive"], "demo-passive"))
         key = demos.cache_key(self, tasks)
         cached = demos.load(key, tasks)
         if cached is not None:
             return cached
         for t in tasks:
             self.pool.submit(t)
-        outs = [self.pool.get() for _ in tqdm(range(len(tasks)), desc="warm start", unit="ep",
+        outs = [self.pool.get() for _ in tqdm(range(len(tasks)), desc="expert demonstrations", unit="ep",
                                               disable=not self.cfg.progress)]
         outs.sort(key=lambda o: -o.task.episode)
         demos.save(key, outs)
         return outs
 
-    def clone(self, outs: list[Any], chosen: dict[str, set[str]]) -> None:
-        """Behaviour cloning of the actor's mean on the chosen demonstrations."""
+    def clone(self, picked: list[Any]) -> None:
+        """Behaviour cloning of the actor's mean on the ``picked`` demonstrations."""
         import torch
 
         from curate.rl.buffers import MixedSampler, ReplayBuffer
 
-        picked = [o for o in outs if o.task.policy in chosen.get(o.task.object_id, ())]
         n = sum(len(o.action) for o in picked)
         if not n:
             return
@@ -249,6 +309,23 @@ class CurriculumMixin:
             loss = self.sac.clone_update(b)
             if self.tb is not None and i % 20 == 0:
                 self.tb.add_scalar("loss/clone", loss, i)
+
+
+def reliability(rows: list[dict[str, Any]]) -> dict[str, tuple[float, float]]:
+    """Per candidate of expert-table ``rows``: (share of its units held, mean Q1)."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by.setdefault(r["candidate"], []).append(r)
+    return {c: (float(np.mean([r["success"] for r in rs])), float(np.mean([r["Q1"] for r in rs])))
+            for c, rs in by.items()}
+
+
+def demonstration_summary(picked: list[Any]) -> dict[str, list[str]]:
+    """Per object, the policies of its cloned demonstrations (warm_start.json's ``chosen``)."""
+    out: dict[str, set[str]] = {}
+    for o in picked:
+        out.setdefault(o.task.object_id, set()).add(o.task.policy)
+    return {oid: sorted(v) for oid, v in sorted(out.items())}
 
 
 def choose_demonstrations(outs: list[Any], how: str = "global") -> dict[str, set[str]]:

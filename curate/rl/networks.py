@@ -153,11 +153,15 @@ class ObsLayout:
         return (u + 1.0) * 0.5 * high
 
 
-def mlp(sizes: list[int], out_act: bool = True) -> nn.Sequential:
+def mlp(sizes: list[int], out_act: bool = True, layer_norm: bool = False) -> nn.Sequential:
+    """Linear layers of ``sizes`` with ReLUs between them (and after the last with ``out_act``);
+    ``layer_norm`` puts a LayerNorm before each hidden ReLU, as RLPD's critics have."""
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
         layers.append(nn.Linear(a, b))
         if out_act or i < len(sizes) - 2:
+            if layer_norm:
+                layers.append(nn.LayerNorm(b))
             layers.append(nn.ReLU())
     return nn.Sequential(*layers)
 
@@ -259,12 +263,17 @@ class Actor(nn.Module):
 
 
 class VectorCritic(nn.Module):
-    """Q(s, a) as the vector (Q_g, Q_e): grasp and efficiency returns. (B, size), (B, A) -> (B, 2)."""
+    """Q(s, a) as the vector (Q_g, Q_e): grasp and efficiency returns. (B, size), (B, A) -> (B, 2).
 
-    def __init__(self, layout: ObsLayout, hidden: int = 512, mask: np.ndarray | None = None):
+    ``layer_norm``: LayerNorm in the head's hidden layers (RLPD, Ball et al. 2023: it keeps the
+    critic from extrapolating wildly on actions far from the demonstrations')."""
+
+    def __init__(self, layout: ObsLayout, hidden: int = 512, mask: np.ndarray | None = None,
+                 layer_norm: bool = False):
         super().__init__()
         self.trunk = Trunk(layout, mask)
-        self.body = mlp([self.trunk.out_dim + layout.action_size, hidden, hidden, 2], out_act=False)
+        self.body = mlp([self.trunk.out_dim + layout.action_size, hidden, hidden, 2], out_act=False,
+                        layer_norm=layer_norm)
 
     def forward(self, obs: torch.Tensor, unit_action: torch.Tensor) -> torch.Tensor:
         return self.body(torch.cat([self.trunk(obs), unit_action], dim=1))

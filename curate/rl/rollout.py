@@ -61,8 +61,9 @@ class Task:
     mode: str
     """Env mode: gtl | gwl | chi1_0 | chi1_1."""
     policy: str = "sac"
-    """``sac`` (the stochastic actor), ``sac-mean``, ``scripted:<strategy>``, or a pin baseline
-    by name (``passive``)."""
+    """``sac`` (the stochastic actor), ``sac-mean``, ``scripted:<strategy>``, a pin baseline
+    by name (``passive``), an expert candidate (a policy folder, or ``pattern:NAME`` with
+    ``press``)."""
     version: int = 0
     """Weights version the episode needs at least (sac only)."""
     log: bool = False
@@ -72,6 +73,11 @@ class Task:
     noise: float = 1.0
     """``sac`` only: the actor's spread is scaled by this (the pre-collected buffer's
     low-noise collection)."""
+    press: list[float] | None = None
+    """``pattern:NAME`` only: the searched per-pin pattern's 32 press values past each pin's ray
+    distance (negative: that pin stays off), as the expert table stores them."""
+    ground_steps: int = 0
+    """``pattern:NAME`` only: the pattern's ground steps."""
 
 
 @dataclass
@@ -116,6 +122,8 @@ class Runner:
 
             self.encoder = DGCNN(**spec.encoder)
         self.version = -1
+        self._folders: dict[str, Any] = {}
+        """Policy folders that tasks named, loaded once."""
 
     def _load(self, need: int) -> None:
         from curate.rl.checkpoint import load_tensors
@@ -142,12 +150,7 @@ class Runner:
         elif task.policy.startswith("scripted:"):
             policy = ScriptedPolicy(task.policy.split(":", 1)[1])
         else:
-            from curate.evaluation.baselines import get_baseline
-
-            # A pin baseline by name (validation measures "passive" on the same episodes).
-            policy = get_baseline(task.policy)
-            if policy is None:
-                raise CurateError(f"rollout task names no policy a worker can run: {task.policy!r}")
+            policy = self._named_policy(task)
         obs_l, next_l, act_l, infos = [], [], [], []
 
         def on_step(obs, action, reward, next_obs, terminated, info):
@@ -170,6 +173,28 @@ class Runner:
                              on_step=on_step, yaw_deg=task.yaw)
         return EpisodeOut(task, np.stack(obs_l), np.stack(next_l), np.stack(act_l), infos, result,
                           self.version if task.policy.startswith("sac") else -1, self.worker)
+
+    def _named_policy(self, task: Task) -> Any:
+        """A pin baseline by name (validation measures "passive" on the same episodes), or an
+        expert candidate: a searched pattern, or a policy folder (loaded once per worker)."""
+        from curate.evaluation.baselines import get_baseline
+
+        if task.policy.startswith("pattern:"):
+            from curate.rl.expert.candidates import pattern_policy
+
+            if task.press is None:
+                raise CurateError(f"rollout task {task.policy!r} carries no press values")
+            return pattern_policy(np.asarray(task.press, np.float64), task.ground_steps, task.policy[8:])
+        policy = get_baseline(task.policy)
+        if policy is not None:
+            return policy
+        if Path(task.policy).is_dir():
+            from curate.rl.policy import load_policy
+
+            if task.policy not in self._folders:
+                self._folders[task.policy] = load_policy(task.policy)
+            return self._folders[task.policy]
+        raise CurateError(f"rollout task names no policy a worker can run: {task.policy!r}")
 
     def close(self) -> None:
         self.env.close()

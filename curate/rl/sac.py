@@ -17,6 +17,7 @@ Optional terms, each off by default and named in the config:
 - ``bc_weight``: behaviour cloning of demonstration actions (the scripted warm start): the
   actor's mean is pulled towards stored actions of transitions flagged as demonstrations;
   with ``bc_q_filter`` only where min_k Q^k(s, a_demo) > min_k Q^k(s, pi(s)).
+- ``critic_layernorm``: LayerNorm in the critics (RLPD's recipe beside prior data).
 - an ``encoder`` (end-to-end mode): the object feature in each observation is replaced by
   ``encoder(points)`` of the transition's object, and the critic loss trains the encoder.
 """
@@ -65,8 +66,8 @@ class SAC(nn.Module):
         self.layout = layout
         self.config = config
         self.actor = Actor(layout, config.hidden, mask, (config.chi1_init_p, config.chi2_init_p))
-        self.q1 = VectorCritic(layout, config.hidden, mask)
-        self.q2 = VectorCritic(layout, config.hidden, mask)
+        self.q1 = VectorCritic(layout, config.hidden, mask, config.critic_layernorm)
+        self.q2 = VectorCritic(layout, config.hidden, mask, config.critic_layernorm)
         self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
         self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(float(np.log(config.alpha_init))))

@@ -75,8 +75,8 @@ class TrainConfig:
     split: str = "train"
     """Split the episodes draw objects from."""
     val_split: str = "unseen"
-    """Validation objects: a split name, or a prefix (``unseen`` takes every ``unseen:*``);
-    never trained on. '' disables validation."""
+    """Validation objects: a split name, a prefix (``unseen`` takes every ``unseen:*``) or a
+    split expression (``unseen:pybullet+train/val``); never trained on. '' disables validation."""
     val_every: int = 5000
     """Env transitions between validations (and best-policy saves)."""
     val_yaws: list[float] = field(default_factory=lambda: [-45.0, -15.0, 15.0, 45.0])
@@ -88,7 +88,16 @@ class TrainConfig:
     """Training episodes draw the object's yaw in +-this (augmentation; eval keeps the env's)."""
     warm_start: str = "none"
     """``none``: the paper's recipe; ``scripted``: demonstrations of curate.evaluation.scripted fill
-    the buffer and the actor is cloned on one strategy first (a deviation, docs/training.md)."""
+    the buffer and the actor is cloned on one strategy first (a deviation, docs/training.md);
+    ``expert``: each train (object, yaw)'s best held candidate in ``--expert-table`` is replayed
+    as the demonstration, and the actor is cloned on them (docs/expert.md, "SAC from the
+    expert")."""
+    expert_table: str = ""
+    """With ``--warm-start expert``: the folder of a ``curate expert`` table on this manifest.
+    Its units whose object is in ``--split`` are demonstrated; the others are ignored."""
+    demo_share: float = 0.0
+    """Share of every SAC batch drawn from a fixed buffer of the demonstrations (RLPD: 0.5);
+    0 puts them in the self-exploration FIFO, where newer experience pushes them out."""
     demo_yaws: list[float] = field(default_factory=lambda: [0.0, 40.0])
     """Yaws of the scripted demonstrations (one episode per object, strategy and yaw)."""
     demo_strategies: list[str] = field(default_factory=list)
@@ -156,6 +165,13 @@ class Trainer(CurriculumMixin, ValidationMixin):
         self.cfg = cfg
         self.backend()  # a bad --backend fails here, before any work
         self.demo_strategy_names()  # and so does a strategy name that does not exist
+        if cfg.warm_start not in ("none", "scripted", "expert"):
+            raise CurateError(f"--warm-start must be none, scripted or expert, not {cfg.warm_start!r}")
+        if cfg.warm_start == "expert" and not (Path(cfg.expert_table) / "expert.json").is_file():
+            raise CurateError(f"--warm-start expert needs --expert-table, the folder of a curate expert table "
+                              f"(no expert.json in {cfg.expert_table!r})")
+        if not 0.0 <= cfg.demo_share < 1.0:
+            raise CurateError(f"--demo-share must be in [0, 1), not {cfg.demo_share}")
         self.ablation = get_ablation(cfg.ablation)
         self.out = Path(cfg.out)
         self.ckpt_dir = Path(cfg.checkpoint_dir).expanduser() if cfg.checkpoint_dir else self.out / "checkpoint"
@@ -180,6 +196,9 @@ class Trainer(CurriculumMixin, ValidationMixin):
         self.pre_fifo = ReplayBuffer(cfg.self_buffer, self.layout)
         """The air-only stage's own experience (it learns from it; the pre-collected buffer
         holds what its converged actor then collects)."""
+        self.demo_buf: Any = None
+        """With ``demo_share`` > 0: the demonstrations, kept apart for the whole run (filled by
+        the warm start, and again from the demonstration cache on a resume)."""
         self.sampler = MixedSampler([self.self_buf, self.pre_buf], self.table, self.layout,
                                     derive_seed(cfg.seed, "sampler"))
         self.task_rng = np.random.default_rng(derive_seed(cfg.seed, "tasks"))
@@ -326,6 +345,8 @@ class Trainer(CurriculumMixin, ValidationMixin):
         # ablation leaves stage 1 out), so curriculum ablations keep it.
         if self.warm_start_on() and not p.warm_started:
             self.warm_start()
+        elif p.warm_started and self.cfg.demo_share > 0 and self.demo_buf is None:
+            self.refill_demonstrations()
         if stage == "pre" and p.stage_steps["pre"] == 0:
             ck.save_snapshot(self, "stage1")
         if stage == "2":
@@ -335,6 +356,7 @@ class Trainer(CurriculumMixin, ValidationMixin):
         self.sampler.shares = None
         if stage == "2" and self.cfg.pre_share >= 0:
             self.sampler.shares = [1.0 - self.cfg.pre_share, self.cfg.pre_share]
+        self.with_demo_share()
         bar = tqdm(total=budget, initial=min(p.stage_steps[stage], budget), desc=f"stage {stage}",
                    unit="step", disable=not self.cfg.progress, dynamic_ncols=True)
         next_val = (p.stage_steps[stage] // self.cfg.val_every + 1) * self.cfg.val_every
@@ -365,6 +387,18 @@ class Trainer(CurriculumMixin, ValidationMixin):
         p.stage_done[stage] = True
         ck.save(self)
 
+    def with_demo_share(self) -> None:
+        """Give the demonstration buffer ``demo_share`` of every batch, the sampler's other
+        buffers the rest in their proportions (RLPD's symmetric sampling at 0.5)."""
+        if self.demo_buf is None or self.cfg.demo_share <= 0:
+            return
+        bufs = [b for b in self.sampler.buffers if b is not self.demo_buf]
+        base = self.sampler.shares or [float(b.capacity) for b in bufs]
+        total = sum(base) or 1.0
+        d = self.cfg.demo_share
+        self.sampler.buffers = [*bufs, self.demo_buf]
+        self.sampler.shares = [(1.0 - d) * x / total for x in base] + [d]
+
     # -- episodes and updates --------------------------------------------------------------
     def drain(self, stage: str, fill: Any) -> None:
         """Wait for the episodes in flight and store them (before a validation or a
@@ -378,10 +412,7 @@ class Trainer(CurriculumMixin, ValidationMixin):
 
         ``demo``: a scripted warm-start episode (not counted as training experience);
         ``clone``: its actions are behaviour-cloning targets (the buffer's demo flag)."""
-        row = self.table.row(out.task.object_id)
-        rew = self.rewards(out, stage)
-        for t in range(len(out.action)):
-            fill.add(out.obs[t], out.action[t], rew[t], out.next_obs[t], float(out.infos[t]["done"]), row, clone)
+        self.store(out, stage, fill, clone)
         p = self.progress
         n = len(out.action)
         if not demo:
@@ -398,6 +429,13 @@ class Trainer(CurriculumMixin, ValidationMixin):
             self.tb.add_scalar("episode/return", float(out.result["return"]), step)
             self.tb.add_scalar("episode/gwl", float(out.result["mode"] == "GwL"), step)
         return n
+
+    def store(self, out: Any, stage: str, fill: Any, clone: bool = False) -> None:
+        """An episode's transitions, with the stage's rewards, into the buffer ``fill``."""
+        row = self.table.row(out.task.object_id)
+        rew = self.rewards(out, stage)
+        for t in range(len(out.action)):
+            fill.add(out.obs[t], out.action[t], rew[t], out.next_obs[t], float(out.infos[t]["done"]), row, clone)
 
     def learn(self, new_transitions: int) -> None:
         if len(self.self_buf) + len(self.pre_buf) < self.cfg.learning_starts:

@@ -26,7 +26,14 @@ class ValidationMixin:
         if not v:
             return []
         objs = self.manifest.get("objects") or []
-        ids = sorted(o["id"] for o in objs if (o.get("split") or "") == v or (o.get("split") or "").startswith(v + ":"))
+        if any(c in v for c in "+/") or v.startswith("tag:"):
+            from curate.sim.env import select_objects
+
+            # A split expression (unseen:pybullet+train/val), as curate expert and eval take.
+            ids = [o["id"] for o in select_objects(self.manifest, v, str(self.manifest_path))]
+        else:
+            ids = sorted(o["id"] for o in objs
+                         if (o.get("split") or "") == v or (o.get("split") or "").startswith(v + ":"))
         return [i for i in ids if i not in set(self.train_ids)]
 
     # -- validation ------------------------------------------------------------------------

@@ -327,66 +327,14 @@ def load_chooser(path: str | Path) -> ChooserPolicy:
 
 
 # --------------------------------------------------------------------------- validation
-_V: dict[str, Any] = {}
-
-
-def _init_val(manifest: str, split: str, folder: str) -> None:
-    from curate.rl.expert.table import expert_env
-
-    _V["env"] = expert_env(manifest, split)
-    _V["pol"] = load_chooser(folder)
-
-
-def _val_episode(unit: tuple[str, int, float, int]) -> dict[str, Any]:
-    from curate.evaluation.episode import run_episode
-
-    oid, j, yaw, seed = unit
-    r = run_episode(_V["env"], _V["pol"], oid, seed, 0, None, None, yaw_deg=yaw)
-    return {"object": oid, "yaw_index": j, "success": bool(r["success"]), "choice": _V["pol"].last_choice}
-
-
 def validate(folder: Path, val_table: Path, workers: int) -> dict[str, Any]:
     """The chooser on every unit of ``val_table`` (its object, yaw and seed), paired with the
-    table's passive episode there, beside the table's per-episode oracle."""
-    from scipy.stats import binomtest
+    table's passive episode there, beside the table's per-episode oracle
+    (:func:`curate.rl.expert.paired.validate_policy`; ``chooser`` is its ``policy``)."""
+    from curate.rl.expert.paired import validate_policy
 
-    from curate.build.backends import LOCAL, map_unordered
-    from curate.evaluation.stats import wilson_interval
-    from curate.rl.expert.table import Table
-
-    load_chooser(folder)  # a folder that does not load fails here, not in every worker
-    meta = json.loads((val_table / "expert.json").read_text())["settings"]
-    rows = Table(val_table, 256).load()
-    by: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
-    for r in rows:
-        by.setdefault((r["object"], r["yaw_index"]), {})[r["candidate"]] = r
-    keys = sorted(k for k in by if "passive" in by[k])
-    units = [(k[0], k[1], by[k]["passive"]["yaw_deg"], by[k]["passive"]["seed"]) for k in keys]
-    got = {(o["object"], o["yaw_index"]): o for o in map_unordered(
-        _val_episode, units, workers, _init_val, (meta["manifest"], meta["split"], str(folder)), LOCAL)}
-    n = len(keys)
-    ours = [got[k]["success"] for k in keys]
-    passive = [by[k]["passive"]["success"] for k in keys]
-    oracle = [any(r["success"] for r in by[k].values()) for k in keys]
-    wins = sum(a and not b for a, b in zip(ours, passive))
-    losses = sum(b and not a for a, b in zip(ours, passive))
-    choices: dict[str, int] = {}
-    for k in keys:
-        choices[got[k]["choice"]] = choices.get(got[k]["choice"], 0) + 1
-
-    def s(v: list[bool]) -> dict[str, Any]:
-        return {"S": round(100 * sum(v) / n, 1), "ci": [round(100 * x, 1) for x in wilson_interval(sum(v), n)]}
-
-    gain_o = (sum(oracle) - sum(passive)) / n
-    gain = (sum(ours) - sum(passive)) / n
-    return {"table": str(val_table), "split": meta["split"], "units": n,
-            "objects": len({k[0] for k in keys}), "chooser": s(ours), "passive": s(passive), "oracle": s(oracle),
-            "wins": wins, "losses": losses,
-            "mcnemar_p": round(float(binomtest(wins, wins + losses).pvalue), 4) if wins + losses else 1.0,
-            "share_of_oracle_gain": round(gain / gain_o, 3) if gain_o > 0 else None,
-            "choices": dict(sorted(choices.items(), key=lambda kv: -kv[1])),
-            "per_unit": [{"object": k[0], "yaw_index": k[1], "choice": got[k]["choice"], "success": got[k]["success"],
-                          "passive": by[k]["passive"]["success"], "oracle": o} for k, o in zip(keys, oracle)]}
+    v = validate_policy(str(folder), val_table, workers, load_chooser)
+    return {"chooser": v["policy"], **v}
 
 
 # --------------------------------------------------------------------------- the command
