@@ -230,6 +230,8 @@ def test_expert_validate_pairs_a_policy_with_the_tables_passive(tables, tmp_path
     assert v["per_unit"][0]["success"] == v["per_unit"][0]["passive"]
     assert "passive: 1 episodes on 1 objects" in capsys.readouterr().out
     assert main(["expert-validate", "--policy", "passive", "--table", str(tmp_path), "--workers", "1"]) == 2
+    assert main(["expert-validate", "--policy", "wsg50", "--table", str(tables / "val"), "--workers", "1"]) == 2
+    assert "pin-gripper episodes" in capsys.readouterr().err
 
 
 def test_sac_from_the_expert_clones_the_held_units_and_keeps_them_apart(manifest, tables, tmp_path):

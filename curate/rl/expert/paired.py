@@ -22,8 +22,8 @@ _V: dict[str, Any] = {}
 def _init(manifest: str, split: str, load: Callable[[str], Any], policy: str) -> None:
     from curate.rl.expert.table import expert_env
 
-    _V["env"] = expert_env(manifest, split)
     _V["pol"] = load(policy)
+    _V["env"] = expert_env(manifest, split, _V["pol"])
 
 
 def _episode(unit: tuple[str, int, float, int]) -> dict[str, Any]:
@@ -56,7 +56,9 @@ def validate_policy(policy: str, val_table: Path, workers: int, load: Callable[[
     from curate.errors import CurateError
     from curate.evaluation.stats import wilson_interval
 
-    load(policy)  # a policy that does not load fails here, not in every worker
+    pol = load(policy)  # a policy that does not load fails here, not in every worker
+    if getattr(pol, "gripper", "pin") != "pin":
+        raise CurateError(f"{policy}: a {pol.gripper} policy; an expert table's episodes are pin-gripper episodes")
     if not (val_table / "expert.json").is_file():
         raise CurateError(f"{val_table}: no expert.json; --table takes the folder of a curate expert table")
     meta, by = table_units(val_table)

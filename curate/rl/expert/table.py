@@ -87,12 +87,19 @@ def unit_seed(seed: int, object_id: str, j: int) -> int:
 _W: dict[str, Any] = {}
 
 
-def expert_env(manifest: str, split: str) -> Any:
+def expert_env(manifest: str, split: str, policy: Any = None) -> Any:
     """The env every expert episode runs in (the table's, the chooser's first observations and
-    validation, the stability check's reruns): today's default physics, pin gripper, ``gwl``."""
+    validation, the stability check's reruns): today's default physics, pin gripper, ``gwl``.
+    With ``policy``, what that policy needs to see is filled in as ``curate eval`` does (a
+    camera student's observation, a trained policy's encoder)."""
     from curate.sim.env import EnvConfig, PinPressionEnv
 
-    return PinPressionEnv(manifest, split=split, config=EnvConfig(gripper="pin", mode="gwl"))
+    config = EnvConfig(gripper="pin", mode="gwl")
+    if policy is not None:
+        from curate.evaluation.eval import with_policy_settings
+
+        config = with_policy_settings(config, policy)
+    return PinPressionEnv(manifest, split=split, config=config)
 
 
 def _init(manifest: str, split: str, names: list[str]) -> None:
