@@ -282,3 +282,21 @@ def test_cross_validation_finds_a_learnable_choice_and_margin_one_is_passive():
     assert cv["passive_S"] == round(100 * float(y[:, 0].mean()), 1) and cv["oracle_S"] == 100.0 and cv["objects"] == 60
     assert cv["by_margin"]["1.0"] == cv["passive_S"]  # margin 1 can never be beaten
     assert cv["by_margin"]["0.0"] >= 90.0 and cv["margin"] < 1.0
+
+
+def test_two_tables_with_the_same_unit_numbers_stay_apart(tmp_path):
+    """Unit 0 of a table made with --seed 1 is another episode than unit 0 of a --seed 0 one:
+    the chooser keeps both, each with its own labels and first observation."""
+    from curate.rl.expert.chooser import load_units
+
+    for i, held in enumerate((True, False)):
+        t = tmp_path / f"t{i}"
+        t.mkdir()
+        (t / "expert.json").write_text(json.dumps({"settings": {"manifest": "m", "split": "train"}}))
+        Table(t, 256).add([{"object": "o", "yaw_index": 0, "yaw_deg": 10.0 * i, "seed": i, "candidate": c,
+                            "success": held if c == "passive" else not held, "Q1": 0.1, "T": 1.0}
+                           for c in ("passive", "scripted:all-2")])
+        np.savez(t / "first_features.npz", object=np.array(["o"]), yaw_index=np.array([0]), x=np.full((1, 3), i, np.float32))
+    u, cands, _ = load_units([tmp_path / "t0", tmp_path / "t1"], None, None, workers=1)
+    assert cands == ["passive", "scripted:all-2"] and len(u.keys) == 2
+    assert u.y.tolist() == [[1.0, 0.0], [0.0, 1.0]] and u.x[:, 0].tolist() == [0.0, 1.0]

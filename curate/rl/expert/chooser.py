@@ -72,6 +72,10 @@ class ChooserConfig:
     """Simulator processes for the first observations and the validation episodes."""
 
 
+UNIT_STRIDE = 1000
+"""Unit numbers per table in :func:`load_units`: a table has fewer units per object."""
+
+
 class Units(NamedTuple):
     """The table as arrays: one row per (object, yaw) unit."""
 
@@ -142,13 +146,16 @@ def load_units(tables: list[Path], candidates: list[str] | None, objects: set[st
 
     rows_by: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
     feats: dict[tuple[str, int], np.ndarray] = {}
-    for t in tables:
+    for i, t in enumerate(tables):
         if not (t / "expert.json").is_file():
             raise CurateError(f"{t}: not an expert table (no expert.json)")
+        # Two tables number their units alike (unit 0, 1, ...) but run other episodes (another
+        # --seed gives other yaws and seeds): the i-th table's unit j is unit j + i * UNIT_STRIDE.
+        off = i * UNIT_STRIDE
         for r in Table(t, 256).load():
             if objects is None or r["object"] in objects:
-                rows_by.setdefault((r["object"], r["yaw_index"]), {})[r["candidate"]] = r
-        feats.update(first_features(t, workers))
+                rows_by.setdefault((r["object"], int(r["yaw_index"]) + off), {})[r["candidate"]] = r
+        feats.update({(o, j + off): x for (o, j), x in first_features(t, workers).items()})
     keys = sorted(k for k in rows_by if "passive" in rows_by[k])
     if not keys:
         raise CurateError(f"{', '.join(map(str, tables))}: no unit with a passive episode among the chosen objects")
