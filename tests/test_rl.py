@@ -499,3 +499,28 @@ def test_demo_strategies_pick_the_warm_start_episodes(small_manifest: Path, tmp_
     assert tr.demo_strategy_names() == ["all-3", "press10-2"]
     with pytest.raises(CurateError, match="no-such"):
         Trainer(_tiny_cfg(small_manifest, tmp_path / "b", demo_strategies=["no-such"]))
+
+
+def test_scripted_warm_start_clones_one_strategy_and_caches_its_episodes(small_manifest: Path, tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch):
+    """--warm-start scripted: one episode per train object, strategy and demo yaw; the actor is
+    cloned on the held ones of the chosen strategy, and a second run reads the episodes back
+    from the cache instead of running them."""
+    from curate.rl.sac import SACConfig
+    from curate.rl.train import Trainer
+
+    monkeypatch.setenv("CURATE_CACHE_DIR", str(tmp_path / "cache"))
+    kw = dict(warm_start="scripted", demo_strategies=["all-1", "bottom1-2"], demo_yaws=[0.0], bc_updates=3,
+              critic_warmup_updates=2, stage="1", steps=4, log_share=0.0, tensorboard=False)
+    tr = Trainer(_tiny_cfg(small_manifest, tmp_path / "a", **kw), SACConfig(batch_size=8, hidden=32))
+    tr.run()
+    ws = json.loads((tmp_path / "a" / "warm_start.json").read_text())
+    n_objects = len(tr.train_ids)
+    assert ws["source"] == "scripted" and ws["episodes"] == 2 * n_objects
+    assert 0 < ws["cloned_episodes"] <= n_objects  # the one chosen strategy, where it held
+    assert len({p for v in ws["chosen"].values() for p in v}) == 1
+    assert (tmp_path / "a" / "warm_start.safetensors").is_file()
+    again = Trainer(_tiny_cfg(small_manifest, tmp_path / "b", **kw), SACConfig(batch_size=8, hidden=32))
+    again.pool = None  # a cache miss would need the pool: none is there
+    assert [o.result["success"] for o in again.demonstrations()] == [o["success"] for o in
+        (json.loads(x) for x in (tmp_path / "a" / "episodes.jsonl").read_text().splitlines()) if o["demo"]]

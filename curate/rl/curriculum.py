@@ -234,12 +234,8 @@ class CurriculumMixin:
     def expert_demonstrations(self) -> list[Any]:
         """Each train (object, yaw) unit of ``--expert-table``: of its held candidates the most
         reliable over the table (:func:`reliability`), replayed on the unit's episode, and
-        where passive lost that unit,
-        passive too (stage ``demo-passive``, never cloned: it shows the critics what the rescue
-        is worth). Cached on disk like the scripted demonstrations."""
-        from tqdm import tqdm
-
-        from curate.rl import demos
+        where passive lost that unit, passive too (stage ``demo-passive``, never cloned: it
+        shows the critics what the rescue is worth). Cached like the scripted ones."""
         from curate.rl.expert.table import Table
         from curate.rl.rollout import Task
 
@@ -268,18 +264,42 @@ class CurriculumMixin:
                 continue
             # The globally most reliable of the held candidates, not the unit's best by Q1:
             # cloning many strategies blends them (docs/training.md), so the demonstrations
-            # keep to as few as the rescues need (passive wherever it held).
+            # keep to as few strategies as the rescues need.
             best = by[max(held, key=lambda c: rank[c])]
             tasks.append(task(best, "demo"))
             if best["candidate"] != "passive" and "passive" in by and not by["passive"]["success"]:
                 tasks.append(task(by["passive"], "demo-passive"))
+        return self.run_demonstrations(tasks, "expert demonstrations")
+
+    def demonstrations(self) -> list[Any]:
+        """One scripted episode per train object, strategy and demo yaw; cached on disk by
+        everything that decides them, so ablation runs share one collection."""
+        from curate.rl.rollout import Task
+
+        names = self.demo_strategy_names()
+        tasks = []
+        for oid in self.train_ids:
+            for name in names:
+                for yaw_i, yaw in enumerate(self.cfg.demo_yaws):
+                    tasks.append(Task(episode=-1 - len(tasks), stage="demo", object_id=oid,
+                                      seed=derive_seed(self.cfg.seed, "demo", oid, name, str(yaw_i)),
+                                      mode="gwl", policy=f"scripted:{name}", yaw=float(yaw)))
+        return self.run_demonstrations(tasks, "warm start")
+
+    def run_demonstrations(self, tasks: list[Any], desc: str) -> list[Any]:
+        """The episodes of ``tasks`` in task order: from the demonstration cache, else run on
+        the rollout pool and cached."""
+        from tqdm import tqdm
+
+        from curate.rl import demos
+
         key = demos.cache_key(self, tasks)
         cached = demos.load(key, tasks)
         if cached is not None:
             return cached
         for t in tasks:
             self.pool.submit(t)
-        outs = [self.pool.get() for _ in tqdm(range(len(tasks)), desc="expert demonstrations", unit="ep",
+        outs = [self.pool.get() for _ in tqdm(range(len(tasks)), desc=desc, unit="ep",
                                               disable=not self.cfg.progress)]
         outs.sort(key=lambda o: -o.task.episode)
         demos.save(key, outs)
