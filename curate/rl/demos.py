@@ -28,7 +28,8 @@ def _root() -> Path:
 
 
 def cache_key(trainer: Any, tasks: list[Any]) -> str:
-    """sha256 over the manifest hash, env config, strategies, tasks and the code version."""
+    """sha256 over the manifest hash, env config, strategies, tasks, the weights of any policy
+    folder a task names, and the code version."""
     from curate import __version__
     from curate.evaluation.scripted import STRATEGIES
     from curate.fileio import sha256_file
@@ -38,6 +39,8 @@ def cache_key(trainer: Any, tasks: list[Any]) -> str:
     # never read the object feature, and the buffer stores observations without it.
     for k in ("yaw_range_deg", "encoder", "feature_cache"):
         env.pop(k, None)
+    # An expert candidate that is a policy folder acts by its weights, not its name.
+    folders = sorted({t.policy for t in tasks if Path(t.policy).is_dir()})
     doc = {
         "manifest": sha256_file(trainer.manifest_path),
         "env": env,
@@ -45,6 +48,8 @@ def cache_key(trainer: Any, tasks: list[Any]) -> str:
         "tasks": [dataclasses.asdict(t) for t in tasks],
         "version": __version__,
     }
+    if folders:
+        doc["policies"] = {f: sha256_file(Path(f) / "policy.safetensors") for f in folders}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:24]
 
 

@@ -89,9 +89,9 @@ class TrainConfig:
     warm_start: str = "none"
     """``none``: the paper's recipe; ``scripted``: demonstrations of curate.evaluation.scripted fill
     the buffer and the actor is cloned on one strategy first (a deviation, docs/training.md);
-    ``expert``: each train (object, yaw)'s best held candidate in ``--expert-table`` is replayed
-    as the demonstration, and the actor is cloned on them (docs/expert.md, "SAC from the
-    expert")."""
+    ``expert``: each train (object, yaw) unit of ``--expert-table`` is replayed with the most
+    reliable of its held candidates, and the actor is cloned on them (docs/expert.md, "SAC
+    from the expert")."""
     expert_table: str = ""
     """With ``--warm-start expert``: the folder of a ``curate expert`` table on this manifest.
     Its units whose object is in ``--split`` are demonstrated; the others are ignored."""
