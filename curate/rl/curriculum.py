@@ -236,16 +236,12 @@ class CurriculumMixin:
         reliable over the table (:func:`reliability`), replayed on the unit's episode, and
         where passive lost that unit, passive too (stage ``demo-passive``, never cloned: it
         shows the critics what the rescue is worth). Cached like the scripted ones."""
-        from curate.rl.expert.table import Table
+        from curate.rl.expert.paired import table_units
         from curate.rl.rollout import Task
 
         folder = Path(self.cfg.expert_table)
-        rows = Table(folder, 256).load()
         train = set(self.train_ids)
-        units: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
-        for r in rows:
-            if r["object"] in train:
-                units.setdefault((r["object"], int(r["yaw_index"])), {})[r["candidate"]] = r
+        units = {k: by for k, by in table_units(folder)[1].items() if k[0] in train}
         if not units:
             raise CurateError(f"{folder}: the expert table has no unit on the objects of --split {self.cfg.split}")
         tasks: list[Any] = []

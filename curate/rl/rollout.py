@@ -176,25 +176,19 @@ class Runner:
 
     def _named_policy(self, task: Task) -> Any:
         """A pin baseline by name (validation measures "passive" on the same episodes), or an
-        expert candidate: a searched pattern, or a policy folder (loaded once per worker)."""
-        from curate.evaluation.baselines import get_baseline
+        expert candidate: a searched pattern from its press values, or a policy folder (loaded
+        once per worker) by :func:`curate.rl.expert.candidates.make_policy`."""
+        from curate.rl.expert.candidates import make_policy, pattern_policy
 
         if task.policy.startswith("pattern:"):
-            from curate.rl.expert.candidates import pattern_policy
-
             if task.press is None:
                 raise CurateError(f"rollout task {task.policy!r} carries no press values")
             return pattern_policy(np.asarray(task.press, np.float64), task.ground_steps, task.policy[8:])
-        policy = get_baseline(task.policy)
-        if policy is not None:
-            return policy
-        if Path(task.policy).is_dir():
-            from curate.rl.policy import load_policy
-
-            if task.policy not in self._folders:
-                self._folders[task.policy] = load_policy(task.policy)
-            return self._folders[task.policy]
-        raise CurateError(f"rollout task names no policy a worker can run: {task.policy!r}")
+        if not Path(task.policy).is_dir():
+            return make_policy(task.policy)
+        if task.policy not in self._folders:
+            self._folders[task.policy] = make_policy(task.policy)
+        return self._folders[task.policy]
 
     def close(self) -> None:
         self.env.close()

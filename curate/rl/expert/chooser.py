@@ -142,7 +142,7 @@ def load_units(tables: list[Path], candidates: list[str] | None, objects: set[st
     """The units of ``tables`` whose object is in ``objects`` (all when None), with the named
     candidates (those run on at least ``min_share`` of the units when None, passive first).
     Also returns every row by unit and candidate, for scoring choices."""
-    from curate.rl.expert.table import Table
+    from curate.rl.expert.paired import table_units
 
     rows_by: dict[tuple[str, int], dict[str, dict[str, Any]]] = {}
     feats: dict[tuple[str, int], np.ndarray] = {}
@@ -152,9 +152,8 @@ def load_units(tables: list[Path], candidates: list[str] | None, objects: set[st
         # Two tables number their units alike (unit 0, 1, ...) but run other episodes (another
         # --seed gives other yaws and seeds): the i-th table's unit j is unit j + i * UNIT_STRIDE.
         off = i * UNIT_STRIDE
-        for r in Table(t, 256).load():
-            if objects is None or r["object"] in objects:
-                rows_by.setdefault((r["object"], int(r["yaw_index"]) + off), {})[r["candidate"]] = r
+        rows_by.update({(o, j + off): by for (o, j), by in table_units(t)[1].items()
+                        if objects is None or o in objects})
         feats.update({(o, j + off): x for (o, j), x in first_features(t, workers).items()})
     keys = sorted(k for k in rows_by if "passive" in rows_by[k])
     if not keys:

@@ -31,7 +31,7 @@ def _episode(unit: tuple[str, int, float, int]) -> dict[str, Any]:
 
     oid, j, yaw, seed = unit
     r = run_episode(_V["env"], _V["pol"], oid, seed, 0, None, None, yaw_deg=yaw)
-    return {"object": oid, "yaw_index": j, "success": bool(r["success"]), "Q1": float(r["Q1"]),
+    return {"object": oid, "yaw_index": j, "success": bool(r["success"]),
             "choice": getattr(_V["pol"], "last_choice", None)}
 
 
