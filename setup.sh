@@ -37,16 +37,40 @@ LOCK=setup.lock; EXTRAS=""
 ((DEV)) && { LOCK=setup-dev.lock; EXTRAS="[dev,ray]"; }
 
 # setup.lock / setup-dev.lock pin every package a fresh resolve of pyproject.toml chose
-# (bash setup.sh --lock writes them). Installing the pins with --no-deps skips pip's resolver,
-# which reads the metadata of hundreds of local wheels, and two pip processes share the pins,
-# because one pip works on one package at a time and leaves the other core idle. Measured back
-# to back on a fresh venv here: 171.6 s for the plain resolve, 113.5 s with the locks
-# (setup.sh --dev, whole). Each pin names its file (address and sha256), so pip reads no
-# index page either: one half's 67 small packages took 34.1 s with name==version pins and
-# 15.4 s by address, and the packages phase of two fresh clones 62 s, then 41 s. Anything the
-# pins do not cover (a stale lock, another registry, a file gone) falls through to the plain
-# resolve below, so the lock only makes the set-up faster, never different.
-install_locked() {
+# (bash setup.sh --lock writes them), each as its file (address and sha256), so no resolver
+# runs and no index page is read. uv installs them: one process that fetches and unpacks in
+# parallel and links the files from its cache (~/.cache/uv). Measured here, the 146 pins of
+# setup-dev.lock took 7.1 s into a fresh venv with an empty uv cache and 1.4 s with a warm one,
+# against 34 s for the two pip processes below (the packages phase of a fresh clone). uv comes
+# from the lock too (its `uv @` line), installed by pip. Anything the pins do not cover (a stale
+# lock, another registry, a file gone, no uv wheel for this machine) falls through to two pips
+# on the pins, then to the plain resolve, so the lock only makes the set-up faster, never
+# different.
+install_locked_uv() {
+  [[ -f "$LOCK" ]] || return 1
+  local pin; pin=$(grep -E '^uv @' "$LOCK") || return 1
+  if [[ ! -x .venv/bin/uv ]]; then
+    # The venv has no pip yet where it was made without one: this Python's pip installs into it.
+    if [[ -n "${SEED_PIP:-}" ]]; then
+      quiet_pip "$PY" -m pip --python .venv/bin/python install -q --no-compile --no-deps --disable-pip-version-check "$pin" || return 1
+    else
+      quiet_pip "${PIP[@]}" --no-deps "$pin" || return 1
+    fi
+  fi
+  grep -vE '^(#|$|uv @)' "$LOCK" > .venv/lock-uv.txt
+  local UV=(.venv/bin/uv pip install -q --python .venv/bin/python --no-deps)
+  # pip itself goes in beside the pins (the venv was made without it), for users who
+  # `pip install` into the venv later.
+  "${UV[@]}" -r .venv/lock-uv.txt ${SEED_PIP:+"$SEED_PIP"} || return 1
+  SEED_PIP=""
+  # --no-build-isolation: setuptools and wheel (pyproject's build requirements) come from the
+  # lock, so the editable install resolves nothing either.
+  "${UV[@]}" --no-build-isolation -e . || return 1
+}
+
+# The same pins by two pip processes, where uv cannot run: pip works on one package at a time
+# and leaves the other core idle, so two share them.
+install_locked_pip() {
   [[ -f "$LOCK" ]] || return 1
   # pip spends about 0.3 s per requirement finding it before it unpacks anything, so the
   # halves alternate line by line (each gets half of the small packages) and the two largest
@@ -55,14 +79,12 @@ install_locked() {
   # core frees first: behind the first half it was the last to finish (48.5 s against 41.7 s
   # for the second, on a fresh venv).
   local pins small
-  pins=$(grep -vE '^(#|$)' "$LOCK")
+  pins=$(grep -vE '^(#|$|uv @)' "$LOCK")
   small=$(grep -vE '^(torch|open3d|open3d-cpu|setuptools|wheel) @' <<<"$pins")
   grep -E '^(setuptools|wheel) @' <<<"$pins" > .venv/lock-build.txt
   { grep -E '^torch @' <<<"$pins"; awk 'NR % 2 == 1' <<<"$small"; } > .venv/lock-a.txt
   { grep -E '^open3d(-cpu)? @' <<<"$pins"; awk 'NR % 2 == 0' <<<"$small"; } > .venv/lock-b.txt
   quiet_pip env -u PYTHONDONTWRITEBYTECODE "${PIP[@]}" --no-deps -r .venv/lock-build.txt || return 1
-  # --no-build-isolation: setuptools and wheel (pyproject's build requirements) come from the
-  # lock, so the editable install resolves nothing either.
   quiet_pip "${PIP[@]}" --no-deps --no-build-isolation -e . & local e=$!
   quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-a.txt & local a=$!
   quiet_pip "${PIP[@]}" --no-deps -r .venv/lock-b.txt & local b=$!
@@ -78,7 +100,7 @@ if ((LOCK_ONLY)); then
     local tmp; tmp=$(mktemp -d)
     "$PY" -m venv "$tmp/venv"
     quiet_pip "$tmp/venv/bin/python" -m pip install -q --disable-pip-version-check --dry-run --ignore-installed \
-      --report "$tmp/report.json" "torch==2.13.0" "setuptools>=68" wheel -e "$2"
+      --report "$tmp/report.json" "torch==2.13.0" "setuptools>=68" wheel uv -e "$2"
     "$PY" - "$tmp/report.json" "$1" <<'PYEOF'
 import json, sys
 report = json.load(open(sys.argv[1]))
@@ -106,26 +128,32 @@ PYEOF
   exit 0
 fi
 
-# A new venv gets pip from this Python's own pip where it can install into another
-# interpreter (`pip --python`, pip 22.3 on), unpacked without compiling: ensurepip, which
-# `python -m venv` runs, byte-compiles all of pip into every new venv, 8 s here before anything
-# else can start, against 3 s this way. The first pip run below writes the bytecode of the
-# part of pip that installs.
-if [[ ! -x .venv/bin/python ]]; then
-  # The wheel ensurepip would install, where this Python's pip takes --python.
-  pip_wheel=$("$PY" - 2> /dev/null <<'PYEOF' || true
+# A new venv is made without pip: ensurepip, which `python -m venv` runs, byte-compiles all of
+# pip into it, 8 s here before anything else can start. The wheel ensurepip would install goes
+# in unpacked, without compiling: by uv beside the pins, else by this Python's own pip where it
+# can install into another interpreter (`pip --python`, pip 22.3 on), 3 s.
+bundled_pip() {  # the wheel ensurepip would install, where this Python's pip takes --python
+  "$PY" - 2> /dev/null <<'PYEOF' || true
 import ensurepip, pathlib, pip
 if tuple(int(x) for x in pip.__version__.split(".")[:2]) >= (22, 3):
     print(next(pathlib.Path(ensurepip.__file__).parent.glob("_bundled/pip-*.whl"), ""))
 PYEOF
-)
-  if [[ -n "$pip_wheel" ]]; then
+}
+if [[ ! -x .venv/bin/python ]]; then
+  if [[ -n "$(bundled_pip)" ]]; then
     "$PY" -m venv --without-pip .venv
-    quiet_pip "$PY" -m pip --python .venv/bin/python install -q --no-compile --no-deps --disable-pip-version-check "$pip_wheel"
   else
     "$PY" -m venv .venv
   fi
 fi
+SEED_PIP=""
+.venv/bin/python -c "import pip" 2> /dev/null || SEED_PIP=$(bundled_pip)
+# pip in the venv, where uv did not put it there: the pip paths below need it.
+seed_pip() {
+  [[ -z "$SEED_PIP" ]] && return 0
+  quiet_pip "$PY" -m pip --python .venv/bin/python install -q --no-compile --no-deps --disable-pip-version-check "$SEED_PIP"
+  SEED_PIP=""
+}
 PIP=(.venv/bin/python -m pip install -q --no-compile --disable-pip-version-check)
 # A venv made before the switch to open3d's CPU-only build holds the default wheel, which
 # owns the same files: both go, before anything is installed, and the lock puts the CPU one
@@ -141,13 +169,16 @@ fi
 # open3d one file at a time. The bytecode must exist before the tests run: with
 # PYTHONDONTWRITEBYTECODE set (as on these machines) Python would compile on every import.
 plain_resolve() {
+  seed_pip
   quiet_pip "${PIP[@]}" "torch==2.13.0"
   quiet_pip "${PIP[@]}" -e ".$EXTRAS"
 }
 check_pid=""
-if [[ -z "${CURATE_SETUP_MENDED:-}" ]] && install_locked; then
+if [[ -z "${CURATE_SETUP_MENDED:-}" ]] && install_locked_uv; then
   # Whether the pins fit together and fit pyproject.toml: checked beside the bytecode step
-  # below (it takes some 3-6 s), and acted on after it.
+  # below, and acted on after it.
+  .venv/bin/uv pip check --python .venv/bin/python > .venv/pip-check.txt 2>&1 & check_pid=$!
+elif [[ -z "${CURATE_SETUP_MENDED:-}" ]] && seed_pip && install_locked_pip; then
   .venv/bin/python -m pip check > .venv/pip-check.txt 2>&1 & check_pid=$!
 else
   plain_resolve
@@ -209,7 +240,7 @@ t_compile=$SECONDS
 if [[ -n "$check_pid" ]] && ! wait "$check_pid"; then
   # A stale lock: the set-up starts over without the pins, on the plain resolve, which mends
   # what they got wrong (apt is waited for first, so that two never run at once).
-  echo "setup.sh: the installed pins do not fit together ($(head -1 .venv/pip-check.txt)); resolving pyproject.toml" >&2
+  echo "setup.sh: the installed pins do not fit together ($(grep -v '^Using Python' .venv/pip-check.txt | head -1)); resolving pyproject.toml" >&2
   [[ -z "$apt_pid" ]] || wait "$apt_pid" || true
   CURATE_SETUP_MENDED=1 exec bash "$PWD/$(basename "$0")" "$@"
 fi
