@@ -510,8 +510,9 @@ def test_scripted_warm_start_clones_one_strategy_and_caches_its_episodes(small_m
     from curate.rl.train import Trainer
 
     monkeypatch.setenv("CURATE_CACHE_DIR", str(tmp_path / "cache"))
+    # The train split's 4 objects: the demonstrations are per train object.
     kw = dict(warm_start="scripted", demo_strategies=["all-1", "bottom1-2"], demo_yaws=[0.0], bc_updates=3,
-              critic_warmup_updates=2, stage="1", steps=4, log_share=0.0, tensorboard=False)
+              critic_warmup_updates=2, stage="1", steps=4, log_share=0.0, tensorboard=False, split="train")
     tr = Trainer(_tiny_cfg(small_manifest, tmp_path / "a", **kw), SACConfig(batch_size=8, hidden=32))
     tr.run()
     ws = json.loads((tmp_path / "a" / "warm_start.json").read_text())
