@@ -52,7 +52,7 @@ install_locked_uv() {
   if [[ ! -x .venv/bin/uv ]]; then
     # The venv has no pip yet where it was made without one: this Python's pip installs into it.
     if [[ -n "${SEED_PIP:-}" ]]; then
-      quiet_pip "$PY" -m pip --python .venv/bin/python install -q --no-compile --no-deps --disable-pip-version-check "$pin" || return 1
+      pip_into_venv "$pin" || return 1
     else
       quiet_pip "${PIP[@]}" --no-deps "$pin" || return 1
     fi
@@ -148,10 +148,14 @@ if [[ ! -x .venv/bin/python ]]; then
 fi
 SEED_PIP=""
 .venv/bin/python -c "import pip" 2> /dev/null || SEED_PIP=$(bundled_pip)
+# This Python's pip installing wheels into the venv, which may have no pip of its own yet.
+pip_into_venv() {
+  quiet_pip "$PY" -m pip --python .venv/bin/python install -q --no-compile --no-deps --disable-pip-version-check "$@"
+}
 # pip in the venv, where uv did not put it there: the pip paths below need it.
 seed_pip() {
   [[ -z "$SEED_PIP" ]] && return 0
-  quiet_pip "$PY" -m pip --python .venv/bin/python install -q --no-compile --no-deps --disable-pip-version-check "$SEED_PIP"
+  pip_into_venv "$SEED_PIP"
   SEED_PIP=""
 }
 PIP=(.venv/bin/python -m pip install -q --no-compile --disable-pip-version-check)
